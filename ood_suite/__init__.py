@@ -1,5 +1,18 @@
-"""OOD suite: out-of-distribution control tasks from pixels (importing registers the IDs)."""
-from ood_suite.seeds import eval_seeds
+"""OOD suite: out-of-distribution control tasks from pixels.
 
-__all__ = ["eval_seeds"]
+Importing the package registers every ``OOD/<Task>-<Variant>-v0`` ID with Gymnasium.
+"""
+import os
+
+# EGL is the only headless GL backend that works without a display; it must be chosen
+# before mujoco is first imported (here and in every worker process).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from ood_suite.catalog import env_ids, train_id  # noqa: E402
+from ood_suite.registration import register_all  # noqa: E402
+from ood_suite.seeds import eval_seeds  # noqa: E402
+
+register_all()
+
+__all__ = ["env_ids", "eval_seeds", "train_id"]
 __version__ = "0.1.0"

@@ -1,0 +1,181 @@
+"""The task x variant table: the one source of truth of the suite.
+
+Registration (`ood_suite.registration`), `ood-suite list`, BENCHMARK.md's tables (checked
+by a test) and the test suite are all derived from the data below. Adding a task or a
+variant is one entry here.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+ENV_VERSION = "v0"
+NAMESPACE = "OOD"
+
+
+@dataclass(frozen=True)
+class Task:
+    family: str               # "dmc" or "fetch"
+    domain: str               # dm_control domain, or the Fetch task name
+    task: str                 # dm_control task name ("" for Fetch)
+    camera: int | None        # dm_control camera id rendered by default (Fetch: own camera)
+    t_anneal: int             # supplementary Table 6: RND -> symmetry annealing steps
+    torso: str | None = None  # body whose mass the Dist splits perturb
+    goal_task: bool = False   # has a sampled target (UnseenGoal applies)
+    notes: str = ""
+
+
+@dataclass(frozen=True)
+class Variant:
+    axis: str                          # the one axis it shifts relative to Train
+    kwargs: Mapping[str, Any]          # shift magnitudes, as env kwargs
+    tasks: tuple[str, ...] | None      # None: every task
+    description: str
+    # (task, reason) pairs where the shift provably changes nothing; tests check they are inert
+    inert: Mapping[str, str] = field(default_factory=dict)
+
+
+DMC_TASKS = ("AcrobotSwingup", "ReacherHard", "HopperHop", "WalkerWalk", "WalkerRun",
+             "CheetahRun", "QuadrupedRun", "QuadrupedEscape", "HumanoidWalk")
+FETCH_TASKS = ("FetchReach", "FetchPush", "FetchSlide")
+
+TASKS: dict[str, Task] = {
+    "AcrobotSwingup": Task("dmc", "acrobot", "swingup", 0, 200_000),
+    "ReacherHard": Task("dmc", "reacher", "hard", 0, 500_000, goal_task=True),
+    "HopperHop": Task("dmc", "hopper", "hop", 0, 500_000, torso="torso"),
+    "WalkerWalk": Task("dmc", "walker", "walk", 0, 500_000, torso="torso"),
+    "WalkerRun": Task("dmc", "walker", "run", 0, 500_000, torso="torso"),
+    "CheetahRun": Task("dmc", "cheetah", "run", 0, 500_000, torso="torso"),
+    "QuadrupedRun": Task("dmc", "quadruped", "run", 2, 1_000_000, torso="torso"),
+    "QuadrupedEscape": Task("dmc", "quadruped", "escape", 2, 1_000_000, torso="torso"),
+    "HumanoidWalk": Task("dmc", "humanoid", "walk", 0, 1_000_000, torso="torso"),
+    "FetchReach": Task("fetch", "reach", "", None, 200_000, goal_task=True),
+    "FetchPush": Task("fetch", "push", "", None, 500_000, goal_task=True),
+    "FetchSlide": Task("fetch", "slide", "", None, 1_000_000, goal_task=True),
+}
+
+# Train configuration of every task; each variant overrides exactly one axis of it.
+# goal_band: fractions of the workspace radius between which goals are drawn.
+TRAIN_DEFAULTS: dict[str, Any] = {
+    "azimuth_range": (0.0, 0.0),
+    "elevation": None,          # None: the task's standard camera elevation
+    "gravity_scale": 1.0,
+    "friction_scale": 1.0,
+    "n_objects": 1,
+    "goal_band": (0.0, 0.5),
+    "block_mass": 2.0,
+    "dist_split": None,
+}
+
+# Valid ranges of the shift kwargs (closed intervals); a value outside -> ValueError.
+KWARG_RANGES: dict[str, tuple[float, float]] = {
+    "azimuth_range": (-180.0, 180.0),
+    "elevation": (-89.0, 90.0),
+    "gravity_scale": (0.1, 3.0),
+    "friction_scale": (0.05, 5.0),
+    "n_objects": (1, 3),
+    "goal_band": (0.0, 1.0),
+    "block_mass": (0.1, 50.0),
+}
+
+# Distribution-extrapolation splits (DistTrain / UnseenDist): each factor multiplies its
+# nominal model value. DistTrain draws every factor from the lower TRAIN_FRACTION of its
+# range, UnseenDist from the rest. Ranges are symmetric in log-scale around the nominal
+# model (x0.5 .. x2), so DistTrain contains the nominal model and UnseenDist is a pure
+# extrapolation towards a heavier, more damped, grippier robot (BENCHMARK.md).
+DIST_RANGES: dict[str, tuple[float, float]] = {
+    "torso_mass_scale": (0.5, 2.0),
+    "damping_scale": (0.5, 2.0),
+    "friction_scale": (0.5, 2.0),
+}
+DIST_TRAIN_FRACTION = 0.8
+DIST_TASKS = ("WalkerWalk", "WalkerRun", "CheetahRun")
+
+_NO_CONTACT = "nothing touches anything: contact friction never acts"
+
+VARIANTS: dict[str, Variant] = {
+    "Train": Variant("none", {}, None, "the training configuration"),
+    "UnseenView": Variant(
+        "camera", {"azimuth_range": (0.0, 90.0)}, None,
+        "camera azimuth ~ U[0, 90] deg per episode about the look-at point"),
+    "UnseenObject": Variant(
+        "objects", {"n_objects": 3}, ("FetchPush", "FetchSlide"),
+        "3 dynamic blocks instead of 1 (the goal block and two pushable distractors)"),
+    "UnseenGoal": Variant(
+        "goal", {"goal_band": (0.8, 1.0)}, ("FetchReach", "ReacherHard"),
+        "goals in the outer 20 % of the workspace radius (Train: inner 50 %)"),
+    "UnseenGravity": Variant(
+        "gravity", {"gravity_scale": 1.5}, None, "gravity x1.5",
+        inert={"ReacherHard": "the arm moves in the horizontal plane, gravity is along its "
+                              "hinge axes"}),
+    "UnseenFriction": Variant(
+        "friction", {"friction_scale": 2.0}, None, "sliding friction of every geom x2",
+        inert={"ReacherHard": _NO_CONTACT, "AcrobotSwingup": _NO_CONTACT,
+               "FetchReach": "the gripper touches nothing on its way to a goal in the air"}),
+    "HeavyBlock": Variant(
+        "block_mass", {"block_mass": 10.0}, ("FetchPush", "FetchSlide"),
+        "block mass 2 kg -> 10 kg (inertia scaled with it)"),
+    "DistTrain": Variant(
+        "dist", {"dist_split": "train"}, DIST_TASKS,
+        "torso mass, joint damping, contact friction ~ lower 80 % of their ranges"),
+    "UnseenDist": Variant(
+        "dist", {"dist_split": "test"}, DIST_TASKS,
+        "torso mass, joint damping, contact friction ~ upper 20 % of their ranges"),
+}
+
+
+@dataclass(frozen=True)
+class Entry:
+    task: str
+    variant: str
+
+    @property
+    def env_id(self) -> str:
+        return f"{NAMESPACE}/{self.task}-{self.variant}-{ENV_VERSION}"
+
+    @property
+    def spec(self) -> Task:
+        return TASKS[self.task]
+
+    @property
+    def kwargs(self) -> dict[str, Any]:
+        """Shift kwargs of this entry (on top of TRAIN_DEFAULTS)."""
+        return dict(VARIANTS[self.variant].kwargs)
+
+    @property
+    def train_id(self) -> str:
+        """The env an agent trains on before facing this one (DistTrain for UnseenDist)."""
+        base = "DistTrain" if self.variant == "UnseenDist" else "Train"
+        return Entry(self.task, base).env_id
+
+    @property
+    def inert(self) -> str | None:
+        return VARIANTS[self.variant].inert.get(self.task)
+
+
+ENTRIES: tuple[Entry, ...] = tuple(
+    Entry(t, v) for v, var in VARIANTS.items() for t in TASKS
+    if var.tasks is None or t in var.tasks)
+_BY_ID = {e.env_id: e for e in ENTRIES}
+
+
+def env_ids(task: str | None = None, variant: str | None = None) -> list[str]:
+    """Registered IDs, optionally filtered by task and/or variant."""
+    return [e.env_id for e in ENTRIES
+            if (task is None or e.task == task) and (variant is None or e.variant == variant)]
+
+
+def entry(env_id: str) -> Entry:
+    """Catalog entry of an ID (``ood_suite:`` prefix allowed); KeyError with suggestions."""
+    env_id = env_id.split(":", 1)[-1]
+    try:
+        return _BY_ID[env_id]
+    except KeyError:
+        import difflib
+        near = difflib.get_close_matches(env_id, _BY_ID, n=3, cutoff=0.6)
+        hint = f" Did you mean: {', '.join(near)}?" if near else " See `ood-suite list`."
+        raise KeyError(f"unknown env ID {env_id!r}.{hint}") from None
+
+
+def train_id(env_id: str) -> str:
+    return entry(env_id).train_id

@@ -1,0 +1,118 @@
+"""DeepMind Control Suite tasks with the suite's shifts.
+
+The dm_control task runs unchanged (its reward, its initial-state randomisation, its
+1000-control-step episodes); this layer applies the episode context to the live model
+before the task initialises the episode, repeats actions, and renders the (possibly
+re-oriented) standard camera.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import mujoco
+import numpy as np
+from dm_control import suite
+from dm_control.mujoco.engine import Camera
+
+from ood_suite import catalog, shifts
+from ood_suite.envs.base import OODEnv
+
+# Reacher: arm 0.12 + hand 0.12 to the finger (reacher.xml), the radius goals live in.
+REACHER_WORKSPACE = 0.24
+
+
+class DMCEnv(OODEnv):
+    """``OOD/<DMC task>-<variant>-v0``; action repeat 2 by default (DreamerV3, 2023)."""
+
+    def __init__(self, task: str, variant: str, *, action_repeat: int = 2, **kwargs: Any):
+        if not (isinstance(action_repeat, (int, np.integer)) and 1 <= action_repeat <= 8):
+            raise ValueError(f"action_repeat={action_repeat!r} is out of range; valid: 1..8")
+        self.action_repeat = int(action_repeat)
+        self._camera: Camera | None = None
+        super().__init__(task, variant, **kwargs)
+        self.metadata = {**self.metadata,
+                         "render_fps": round(1.0 / (self._dm.control_timestep() * self.action_repeat))}
+
+    def _build(self) -> None:
+        spec = catalog.TASKS[self.task]
+        self._dm = suite.load(spec.domain, spec.task, task_kwargs={"random": 0})
+        self._physics = self._dm.physics
+        aspec = self._dm.action_spec()
+        # Agents act in [-1, 1]; quadruped's actuators have other ranges: map linearly.
+        self._act_low = aspec.minimum.astype(np.float64)
+        self._act_span = (aspec.maximum - aspec.minimum).astype(np.float64)
+        self.camera_id = spec.camera
+        self._torso = (mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, spec.torso)
+                       if spec.torso else None)
+        self._obs_keys = list(self._dm.observation_spec())
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        return self._physics.model.ptr
+
+    @property
+    def data(self) -> mujoco.MjData:
+        return self._physics.data.ptr
+
+    def _action_dim(self) -> int:
+        return int(self._dm.action_spec().shape[0])
+
+    def _state_dim(self) -> int:
+        return int(sum(int(np.prod(s.shape)) for s in self._dm.observation_spec().values()))
+
+    def _apply_context(self, ctx: dict[str, Any]) -> None:
+        masses = {}
+        if self._torso is not None:
+            masses[self._torso] = self.editor.base_mass(self._torso) * ctx["torso_mass_scale"]
+        self._apply_physics(ctx, masses)
+        self.editor.orient_camera(self.camera_id, ctx["azimuth"], self.params["elevation"])
+
+    def _reset_sim(self, ctx: dict[str, Any]) -> None:
+        # dm_control keeps its own RandomState: reseed it from this env's generator so
+        # reset(seed=s) fixes the initial state too.
+        self._dm.task._random = np.random.RandomState(self._seed_from_rng())
+        self._timestep = self._dm.reset()
+        if self.task == "ReacherHard":
+            self._place_reacher_target(ctx)
+        mujoco.mj_forward(self.model, self.data)
+        xmat = self.data.cam_xmat[self.camera_id]
+        ctx["elevation"] = shifts.camera_elevation(xmat)
+        ctx["camera_heading"] = shifts.camera_heading(xmat)
+
+    def _place_reacher_target(self, ctx: dict[str, Any]) -> None:
+        radius = shifts.annulus_radius(self.np_random, ctx["goal_band"], REACHER_WORKSPACE)
+        angle = float(self.np_random.uniform(0.0, 2.0 * math.pi))
+        named = self._physics.named.model
+        named.geom_pos["target", "x"] = radius * math.sin(angle)
+        named.geom_pos["target", "y"] = radius * math.cos(angle)
+        ctx["goal_radius"] = radius
+        ctx["workspace_radius"] = REACHER_WORKSPACE
+
+    def _step_sim(self, action: np.ndarray):
+        reward = 0.0
+        command = self._act_low + (action.astype(np.float64) + 1.0) * 0.5 * self._act_span
+        for _ in range(self.action_repeat):
+            self._timestep = self._dm.step(command)
+            reward += self._timestep.reward or 0.0
+            if self._timestep.last():
+                break
+        last = self._timestep.last()
+        terminated = bool(last and self._timestep.discount == 0.0)
+        return reward, terminated, bool(last and not terminated), {}
+
+    def _render_frame(self, size: int) -> np.ndarray:
+        if self._camera is None or self._camera_size != size:
+            self._camera = Camera(self._physics, height=size, width=size,
+                                  camera_id=self.camera_id)
+            self._camera_size = size
+        self._camera.update()
+        return np.array(self._camera.render(), copy=True)  # the buffer is reused
+
+    def _state(self) -> np.ndarray:
+        obs = self._dm.task.get_observation(self._physics)
+        return np.concatenate([np.asarray(obs[k], np.float64).ravel() for k in self._obs_keys])
+
+    def close(self) -> None:
+        self._camera = None
+        super().close()

@@ -1,0 +1,17 @@
+"""Registers every catalog entry with Gymnasium (runs on ``import ood_suite``)."""
+from __future__ import annotations
+
+import gymnasium as gym
+
+from ood_suite import catalog
+
+
+def register_all() -> None:
+    for e in catalog.ENTRIES:
+        if e.env_id in gym.registry:
+            continue
+        # No TimeLimit: episodes end inside the env (DMC 1000 control steps, Fetch 50),
+        # so the length is right whatever the action repeat.
+        gym.register(id=e.env_id, entry_point="ood_suite.envs:make_env",
+                     kwargs={"task": e.task, "variant": e.variant},
+                     disable_env_checker=False)
