@@ -1,0 +1,70 @@
+"""``ood-suite``: inspect the catalog (``list``) and look at an env (``show``)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from ood_suite import catalog
+
+
+def catalog_rows() -> list[dict]:
+    rows = []
+    for e in catalog.ENTRIES:
+        spec, var = e.spec, catalog.VARIANTS[e.variant]
+        rows.append({"id": e.env_id, "task": e.task, "variant": e.variant,
+                     "family": spec.family, "axis": var.axis,
+                     "shift": {k: list(v) if isinstance(v, tuple) else v
+                               for k, v in e.kwargs.items()},
+                     "train_id": e.train_id, "inert": e.inert})
+    return rows
+
+
+def _table(rows: list[dict]) -> str:
+    cols = ("id", "family", "axis", "shift", "train_id")
+    cells = [[json.dumps(r[c]) if c == "shift" else str(r[c]) for c in cols] for r in rows]
+    widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
+    line = lambda vals: "  ".join(v.ljust(w) for v, w in zip(vals, widths)).rstrip()
+    return "\n".join([line(cols), line(["-" * w for w in widths]), *map(line, cells)])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="ood-suite", description=__doc__)
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    p_list = sub.add_parser("list", help="the registered task x variant IDs")
+    p_list.add_argument("--json", action="store_true", help="machine-readable output")
+    p_list.add_argument("--task", help="only this task")
+    p_list.add_argument("--variant", help="only this variant")
+    p_show = sub.add_parser("show", help="reset an env and print its context")
+    p_show.add_argument("env_id")
+    p_show.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    if args.cmd == "list":
+        for name, valid in (("task", catalog.TASKS), ("variant", catalog.VARIANTS)):
+            value = getattr(args, name)
+            if value is not None and value not in valid:
+                parser.exit(2, f"ood-suite: unknown {name} {value!r}; valid: "
+                               f"{', '.join(valid)}\n")
+        rows = [r for r in catalog_rows()
+                if args.task in (None, r["task"]) and args.variant in (None, r["variant"])]
+        print(json.dumps(rows, indent=1) if args.json else _table(rows))
+        if not args.json:
+            print(f"\n{len(rows)} environments")
+        return 0
+
+    import gymnasium as gym
+    import ood_suite  # noqa: F401  (registers the IDs)
+    try:
+        catalog.entry(args.env_id)
+    except KeyError as err:
+        parser.exit(2, f"ood-suite: {err.args[0]}\n")
+    env = gym.make(args.env_id)
+    _, info = env.reset(seed=args.seed)
+    print(json.dumps(info["context"], indent=1, default=str))
+    env.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
