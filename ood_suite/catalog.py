@@ -31,6 +31,7 @@ class Variant:
     kwargs: Mapping[str, Any]          # shift magnitudes, as env kwargs
     tasks: tuple[str, ...] | None      # None: every task
     description: str
+    fields: str = ""                   # the model fields it writes (BENCHMARK.md)
     # (task, reason) pairs where the shift provably changes nothing; tests check they are inert
     inert: Mapping[str, str] = field(default_factory=dict)
 
@@ -92,35 +93,45 @@ DIST_TRAIN_FRACTION = 0.8
 DIST_TASKS = ("WalkerWalk", "WalkerRun", "CheetahRun")
 
 _NO_CONTACT = "nothing touches anything: contact friction never acts"
+_DIST_FIELDS = ("body_mass, body_inertia of the torso; mj_setConst; dof_damping (all dofs); "
+                "geom_friction[:, 0]")
 
 VARIANTS: dict[str, Variant] = {
     "Train": Variant("none", {}, None, "the training configuration"),
     "UnseenView": Variant(
         "camera", {"azimuth_range": (0.0, 90.0)}, None,
-        "camera azimuth ~ U[0, 90] deg per episode about the look-at point"),
+        "camera azimuth ~ U[0, 90] deg per episode about the look-at point",
+        fields="DMC: cam_poscom0 + cam_mat0 (tracking cameras) or cam_pos + cam_quat "
+               "(fixed); Fetch: the free render camera's azimuth"),
     "UnseenObject": Variant(
         "objects", {"n_objects": 3}, ("FetchPush", "FetchSlide"),
-        "3 dynamic blocks instead of 1 (the goal block and two pushable distractors)"),
+        "3 dynamic blocks instead of 1 (the goal block and two pushable distractors)",
+        fields="model built with free bodies object1, object2 (placed at reset)"),
     "UnseenGoal": Variant(
         "goal", {"goal_band": (0.8, 1.0)}, ("FetchReach", "ReacherHard"),
-        "goals in the outer 20 % of the workspace radius (Train: inner 50 %)"),
+        "goals in the outer 20 % of the workspace radius (Train: inner 50 %)",
+        fields="Reacher: geom_pos['target']; Fetch: the env's goal (and target site)"),
     "UnseenGravity": Variant(
-        "gravity", {"gravity_scale": 1.5}, None, "gravity x1.5",
+        "gravity", {"gravity_scale": 1.5}, None, "gravity x1.5", fields="opt.gravity",
         inert={"ReacherHard": "the arm moves in the horizontal plane, gravity is along its "
                               "hinge axes"}),
     "UnseenFriction": Variant(
         "friction", {"friction_scale": 2.0}, None, "sliding friction of every geom x2",
+        fields="geom_friction[:, 0]",
         inert={"ReacherHard": _NO_CONTACT, "AcrobotSwingup": _NO_CONTACT,
                "FetchReach": "the gripper touches nothing on its way to a goal in the air"}),
     "HeavyBlock": Variant(
         "block_mass", {"block_mass": 10.0}, ("FetchPush", "FetchSlide"),
-        "block mass 2 kg -> 10 kg (inertia scaled with it)"),
+        "block mass 2 kg -> 10 kg (inertia scaled with it)",
+        fields="body_mass, body_inertia of object0; mj_setConst"),
     "DistTrain": Variant(
         "dist", {"dist_split": "train"}, DIST_TASKS,
-        "torso mass, joint damping, contact friction ~ lower 80 % of their ranges"),
+        "torso mass, joint damping, contact friction ~ lower 80 % of their ranges",
+        fields=_DIST_FIELDS),
     "UnseenDist": Variant(
         "dist", {"dist_split": "test"}, DIST_TASKS,
-        "torso mass, joint damping, contact friction ~ upper 20 % of their ranges"),
+        "torso mass, joint damping, contact friction ~ upper 20 % of their ranges",
+        fields=_DIST_FIELDS),
 }
 
 

@@ -1,0 +1,23 @@
+"""The docs say what the code does."""
+from pathlib import Path
+
+from ood_suite import catalog, docs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_benchmark_md_catalog_tables_match_the_catalog():
+    text = (ROOT / "BENCHMARK.md").read_text()
+    assert docs.render(text) == text, "BENCHMARK.md is stale: run `python -m ood_suite.docs`"
+
+
+def test_every_id_and_variant_is_in_benchmark_md():
+    text = (ROOT / "BENCHMARK.md").read_text()
+    for name in (*catalog.TASKS, *catalog.VARIANTS):
+        assert f"| {name} |" in text
+    assert f"{len(catalog.ENTRIES)} in all" in text
+
+
+def test_docs_check_can_fail():
+    text = (ROOT / "BENCHMARK.md").read_text().replace("| 200,000 |", "| 300,000 |", 1)
+    assert docs.render(text) != text
