@@ -1,0 +1,287 @@
+"""Learned controlled Hamiltonian: the invariant H_phi, the input matrix g_phi, their bundle.
+
+Supplementary §6.2, §7.2.2 and §7.2.3. Shapes: ``q, p: [..., N, D]`` (N object slots,
+D = 64 in DreamSAC), ``a: [..., A]``. ``H(q, p) -> [...]`` and ``g(q) -> [..., N, D, A]``:
+the force on slot i is ``g_phi(q^i) a``.
+
+Spatial coordinates and the SE(3) action
+----------------------------------------
+The first 3 coordinates of each slot's q are a position x^i in R^3. The first 3 of its p
+are the conjugate momentum v^i. The other D - 3 coordinates of q and of p are invariant
+scalars. A rigid motion (R, t), with R in SO(3) and t in R^3, acts on every slot at once:
+
+    x^i -> R x^i + t,    v^i -> R v^i,    the scalars unchanged.
+
+This is the cotangent lift of the rigid motion, so it is a canonical (symplectic) map. A
+Hamiltonian invariant under it conserves total linear momentum (sum of v^i) and angular
+momentum (sum of x^i × v^i) when no force acts (Noether).
+
+How the invariance holds by construction
+----------------------------------------
+The network sees the spatial parts only through SE(3) invariants. Per pair (i, j), with
+r_ij = x^j - x^i: a smooth distance sqrt(|r|² + ε), a Gaussian radial basis of it,
+v^i·r, v^j·r, v^i·v^j and the triple product r·(v^i × v^j). Per slot: |v^i|² and the
+scalar coordinates. Translations cancel in r_ij. Rotations preserve dot products, and the
+triple product too because det R = +1. The triple product changes sign under a
+reflection, so H is SE(3)-invariant but not O(3)-invariant. After these features, nothing
+in the network sees coordinates again, so any weights give an invariant H, at
+initialisation and after training.
+
+This is the Lie Transformer's structure for SE(3) acting on a set of particles (§7.2.2).
+The attention logits are a content term plus a term on the pair's group-invariant
+"relative location". Here that term is the exact set of pairwise invariants above, not a
+Monte-Carlo lift to the group, so the invariance is exact, not approximate. Every
+activation is smooth (SiLU, LayerNorm; no ReLU) because the integrators differentiate H.
+With ``spatial_dim=0`` there are no spatial coordinates and the network is a plain
+permutation-invariant set transformer over scalars (used where a system has no Cartesian
+slot structure, e.g. the acrobot bench).
+
+g_phi is the paper's plain MLP on q^i (§7.2.3). It sees absolute positions and is not
+equivariant: the actions are exactly what breaks the symmetry (§6.1).
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+from torch import Tensor, nn
+
+from . import integrators as _int
+
+__all__ = [
+    "SPATIAL_DIM", "rigid_transform", "pair_invariants", "LieSelfAttention",
+    "InvariantEnergyNet", "InvariantHamiltonian", "SeparableHamiltonian", "InputMatrixNet",
+    "HamiltonianDynamics",
+]
+
+SPATIAL_DIM = 3
+
+
+def _no_autocast(x: Tensor):
+    return torch.autocast(device_type=x.device.type, enabled=False)
+
+
+def rigid_transform(q: Tensor, p: Tensor, R: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+    """Apply the rigid motion (R, t) to every slot: x -> R x + t, v -> R v, scalars unchanged."""
+    x, s = q[..., :SPATIAL_DIM], q[..., SPATIAL_DIM:]
+    v, sig = p[..., :SPATIAL_DIM], p[..., SPATIAL_DIM:]
+    x = x @ R.transpose(-1, -2) + t.unsqueeze(-2)
+    v = v @ R.transpose(-1, -2)
+    return torch.cat([x, s], -1), torch.cat([v, sig], -1)
+
+
+def pair_invariants(x: Tensor, v: Optional[Tensor], n_rbf: int = 16, r_max: float = 5.0,
+                    eps: float = 1e-2) -> Tensor:
+    """SE(3)-invariant features of each ordered pair of slots: [..., N, N, F].
+
+    ``x, v: [..., N, 3]``. Everything is a polynomial or a smooth function of one, so it
+    has derivatives everywhere, including at i = j and for coinciding slots (hence the ε
+    in the distance).
+    """
+    r = x.unsqueeze(-3) - x.unsqueeze(-2)                          # r[i, j] = x_j - x_i
+    d = torch.sqrt((r * r).sum(-1, keepdim=True) + eps)
+    centres = torch.linspace(0.0, r_max, n_rbf, device=x.device, dtype=x.dtype)
+    gamma = (n_rbf / r_max) ** 2
+    feats = [torch.exp(-gamma * (d - centres) ** 2), d]
+    if v is not None:
+        vi, vj = v.unsqueeze(-2).expand_as(r), v.unsqueeze(-3).expand_as(r)
+        feats += [(vi * r).sum(-1, keepdim=True), (vj * r).sum(-1, keepdim=True),
+                  (vi * vj).sum(-1, keepdim=True),
+                  (r * torch.linalg.cross(vi, vj, dim=-1)).sum(-1, keepdim=True)]
+    return torch.cat(feats, -1)
+
+
+class LieSelfAttention(nn.Module):
+    """Pre-norm self-attention over slots whose logits and values also see the pair invariants."""
+
+    def __init__(self, width: int = 128, heads: int = 4, pair_width: Optional[int] = 128):
+        super().__init__()
+        assert width % heads == 0
+        self.heads, self.dh = heads, width // heads
+        self.norm1, self.norm2 = nn.LayerNorm(width), nn.LayerNorm(width)
+        self.qkv = nn.Linear(width, 3 * width)
+        self.out = nn.Linear(width, width)
+        self.ff = nn.Sequential(nn.Linear(width, 2 * width), nn.SiLU(), nn.Linear(2 * width, width))
+        if pair_width:
+            self.pair_logit = nn.Linear(pair_width, heads)
+            self.pair_value = nn.Linear(pair_width, width)
+
+    def forward(self, h: Tensor, e: Optional[Tensor]) -> Tensor:
+        *b, n, w = h.shape
+        Q, K, V = self.qkv(self.norm1(h)).view(*b, n, 3, self.heads, self.dh).unbind(-3)
+        logits = torch.einsum("...ihd,...jhd->...hij", Q, K) / math.sqrt(self.dh)
+        vals = V.unsqueeze(-4)                                          # [..., 1, j, h, d]
+        if e is not None:
+            logits = logits + self.pair_logit(e).movedim(-1, -3)        # [..., h, i, j]
+            vals = vals + self.pair_value(e).view(*b, n, n, self.heads, self.dh)
+        attn = torch.softmax(logits, dim=-1)
+        vals = vals.expand(*b, n, n, self.heads, self.dh)
+        msg = torch.einsum("...hij,...ijhd->...ihd", attn, vals).reshape(*b, n, w)
+        h = h + self.out(msg)
+        return h + self.ff(self.norm2(h))
+
+
+class InvariantEnergyNet(nn.Module):
+    """Scalar energy of a set of slots, SE(3)- and permutation-invariant by construction.
+
+    Slot embedding of the invariant per-slot features, then ``layers`` LieSelfAttention
+    blocks, mean pooling over slots, then an MLP to a scalar. ``use_momentum=False`` gives
+    a potential V(q).
+    """
+
+    def __init__(self, slot_dim: int = 64, spatial_dim: int = SPATIAL_DIM, use_momentum: bool = True,
+                 width: int = 128, layers: int = 4, heads: int = 4, n_rbf: int = 16,
+                 r_max: float = 5.0):
+        super().__init__()
+        if spatial_dim not in (0, SPATIAL_DIM):
+            raise ValueError("spatial_dim must be 0 or 3")
+        if slot_dim <= spatial_dim:
+            raise ValueError("slot_dim must exceed spatial_dim")
+        self.slot_dim, self.spatial_dim, self.use_momentum = slot_dim, spatial_dim, use_momentum
+        self.n_rbf, self.r_max = n_rbf, r_max
+        n_scalar = slot_dim - spatial_dim
+        node_in = n_scalar * (2 if use_momentum else 1) + (1 if use_momentum and spatial_dim else 0)
+        self.embed = nn.Sequential(nn.Linear(node_in, width), nn.SiLU(), nn.Linear(width, width))
+        pair_width = None
+        if spatial_dim:
+            pair_in = n_rbf + 1 + (4 if use_momentum else 0)
+            self.pair_embed = nn.Sequential(nn.Linear(pair_in, width), nn.SiLU(), nn.Linear(width, width))
+            pair_width = width
+        self.blocks = nn.ModuleList(LieSelfAttention(width, heads, pair_width) for _ in range(layers))
+        self.head = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, width), nn.SiLU(),
+                                  nn.Linear(width, 1))
+
+    def forward(self, q: Tensor, p: Optional[Tensor] = None) -> Tensor:
+        with _no_autocast(q):
+            q = q.float()
+            k = self.spatial_dim
+            x, s = q[..., :k], q[..., k:]
+            node, v = [s], None
+            if self.use_momentum:
+                p = p.float()
+                v, sig = p[..., :k], p[..., k:]
+                node.append(sig)
+                if k:
+                    node.append((v * v).sum(-1, keepdim=True))
+            h = self.embed(torch.cat(node, -1))
+            e = self.pair_embed(pair_invariants(x, v, self.n_rbf, self.r_max)) if k else None
+            for blk in self.blocks:
+                h = blk(h, e)
+            return self.head(h.mean(-2)).squeeze(-1)
+
+
+class InvariantHamiltonian(InvariantEnergyNet):
+    """The general H_phi(q, p) of §7.2.2: one invariant network over (q, p)."""
+
+    def __init__(self, slot_dim: int = 64, spatial_dim: int = SPATIAL_DIM, **kw):
+        super().__init__(slot_dim, spatial_dim, use_momentum=True, **kw)
+
+    def forward(self, q: Tensor, p: Tensor) -> Tensor:  # noqa: D102 - same as the parent's
+        return super().forward(q, p)
+
+
+class SeparableHamiltonian(nn.Module):
+    """H_phi(q, p) = T(p) + V(q): the option under which explicit leapfrog is exactly symplectic.
+
+    V is the invariant network on q alone. T is a learned positive quadratic form, the
+    same for every slot (slots are interchangeable):
+        T(p) = ½ Σ_i ( m |v^i|² + σ^iᵀ A σ^i ),   A = diag(softplus(c)) + UᵀU,  m = softplus(c_v).
+    |v|² is rotation-invariant, and the scalar block does not mix with v, so T is
+    invariant. Its gradient is analytic (``kinetic_grad``), so a leapfrog step with the
+    ∂V/∂q cache costs one backward pass. At initialisation A = I and m = 1 (unit masses).
+    Limitation: constant masses. A configuration-dependent mass matrix, like the
+    acrobot's, is not separable and can only be approximated.
+    """
+
+    def __init__(self, slot_dim: int = 64, spatial_dim: int = SPATIAL_DIM, **kw):
+        super().__init__()
+        self.spatial_dim = spatial_dim
+        self.V = InvariantEnergyNet(slot_dim, spatial_dim, use_momentum=False, **kw)
+        n_scalar = slot_dim - spatial_dim
+        unit = math.log(math.e - 1.0)                      # softplus(unit) = 1
+        self.c = nn.Parameter(torch.full((n_scalar,), unit))
+        self.U = nn.Parameter(torch.zeros(n_scalar, n_scalar))
+        self.c_v = nn.Parameter(torch.tensor(unit))
+
+    def inverse_mass(self) -> Tensor:
+        return torch.diag(nn.functional.softplus(self.c)) + self.U.T @ self.U
+
+    def kinetic_grad(self, p: Tensor) -> Tensor:
+        with _no_autocast(p):
+            p = p.float()
+            k = self.spatial_dim
+            parts = [nn.functional.softplus(self.c_v) * p[..., :k]] if k else []
+            parts.append(p[..., k:] @ self.inverse_mass())   # A is symmetric
+            return torch.cat(parts, -1)
+
+    def kinetic(self, p: Tensor) -> Tensor:
+        with _no_autocast(p):
+            return 0.5 * (p.float() * self.kinetic_grad(p)).sum((-1, -2))
+
+    def potential(self, q: Tensor) -> Tensor:
+        return self.V(q)
+
+    def forward(self, q: Tensor, p: Tensor) -> Tensor:
+        return self.kinetic(p) + self.potential(q)
+
+
+class InputMatrixNet(nn.Module):
+    """g_phi(q^i) in R^{D × A}: 3-layer MLP, 128 ELU units, applied to each slot (§7.2.3).
+
+    The last layer starts at scale 1e-3 (weights ~ N(0, 1e-3²), zero bias), so the
+    initial dynamics are nearly autonomous.
+    """
+
+    def __init__(self, slot_dim: int = 64, action_dim: int = 1, hidden: int = 128,
+                 init_scale: float = 1e-3):
+        super().__init__()
+        self.slot_dim, self.action_dim = slot_dim, action_dim
+        self.net = nn.Sequential(nn.Linear(slot_dim, hidden), nn.ELU(),
+                                 nn.Linear(hidden, hidden), nn.ELU(),
+                                 nn.Linear(hidden, slot_dim * action_dim))
+        nn.init.normal_(self.net[-1].weight, std=init_scale)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, q: Tensor) -> Tensor:
+        with _no_autocast(q):
+            return self.net(q.float()).view(*q.shape, self.action_dim)
+
+
+class HamiltonianDynamics(nn.Module):
+    """H_phi, g_phi and the integrator choice: the latent transition of Eq. 11.
+
+    ``integrator`` is the default scheme ("euler" for world-model training in the paper's
+    dual strategy, "leapfrog" for imagination; "symplectic_euler" also available). Each call
+    may override it. ``create_graph`` defaults to the grad mode: pass False in imagination
+    (no second derivatives needed). Under torch.no_grad() it is False anyway.
+    """
+
+    def __init__(self, action_dim: int, slot_dim: int = 64, spatial_dim: int = SPATIAL_DIM,
+                 separable: bool = False, integrator: str = "euler", dt: float = 0.1, **net_kw):
+        super().__init__()
+        _int.get_integrator(integrator)  # validate early
+        self.integrator, self.dt, self.separable = integrator, dt, separable
+        cls = SeparableHamiltonian if separable else InvariantHamiltonian
+        self.H = cls(slot_dim, spatial_dim, **net_kw)
+        self.g = InputMatrixNet(slot_dim, action_dim)
+
+    def energy(self, q: Tensor, p: Tensor) -> Tensor:
+        return self.H(q, p)
+
+    def _cg(self, create_graph: Optional[bool]) -> bool:
+        return torch.is_grad_enabled() if create_graph is None else create_graph
+
+    def step(self, q: Tensor, p: Tensor, a: Optional[Tensor], integrator: Optional[str] = None,
+             create_graph: Optional[bool] = None) -> tuple[Tensor, Tensor]:
+        fn = _int.get_integrator(integrator or self.integrator)
+        return fn(self.H, self.g, q, p, a, self.dt, self._cg(create_graph))
+
+    forward = step
+
+    def rollout(self, q: Tensor, p: Tensor, actions: Optional[Tensor] = None,
+                steps: Optional[int] = None, integrator: Optional[str] = None,
+                create_graph: Optional[bool] = None) -> tuple[Tensor, Tensor]:
+        """Time-major actions [T, ..., A]; returns (qs, ps) of shape [T + 1, ..., N, D]."""
+        return _int.rollout(self.H, self.g, q, p, actions, steps, integrator or self.integrator,
+                            self.dt, self._cg(create_graph))
