@@ -86,7 +86,6 @@ class OODEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         ctx = shifts.sample_context(self.params, self.np_random)
-        ctx["split"] = {"DistTrain": "train", "UnseenDist": "test"}.get(self.variant, ctx["split"])
         self.editor.restore()
         self._apply_context(ctx)
         self._reset_sim(ctx)

@@ -1,0 +1,127 @@
+"""Env speed: the suite's wrapper against raw dm_control, and AsyncVectorEnv 2 vs 1 worker.
+
+Raw dm_control does the same work per agent step as the wrapper: `action_repeat` control
+steps and one 64x64 render of the same camera. Two raw baselines: `physics.render` (what
+most code calls; it builds a camera per call) and a persistent `Camera` (what the wrapper
+uses). The overhead is reported against the faster one. Runs are interleaved (A B C A B C
+...) and the median is reported, because this machine is shared and noisy.
+
+    MUJOCO_GL=egl python bench/suite_speed.py [--steps 300] [--reps 3] [--json bench/results/suite_speed.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import gymnasium as gym
+import numpy as np
+from dm_control import suite
+from dm_control.mujoco.engine import Camera
+
+import ood_suite  # noqa: F401
+from ood_suite import catalog
+
+TASKS = ("ReacherHard", "WalkerWalk", "CheetahRun")
+# CPU seconds of this process (the software renderer's threads included) are far less
+# disturbed by other load on a shared machine than wall time; --clock wall switches.
+clock = time.process_time
+WARMUP = 20  # untimed first steps: GL context and scene set-up
+
+
+def actions(n: int, dim: int) -> np.ndarray:
+    return np.random.default_rng(0).uniform(-1, 1, (n, dim)).astype(np.float32)
+
+
+def raw_loop(task: str, steps: int, persistent: bool) -> float:
+    spec = catalog.TASKS[task]
+    env = suite.load(spec.domain, spec.task, task_kwargs={"random": 0})
+    env.reset()
+    acts = actions(steps, env.action_spec().shape[0])
+    cam = Camera(env.physics, 64, 64, spec.camera) if persistent else None
+    t0 = 0.0
+    for i, a in enumerate(acts):
+        if i == WARMUP:
+            t0 = clock()
+        for _ in range(2):
+            ts = env.step(a)
+        if ts.last():
+            env.reset()
+        if persistent:
+            cam.update()
+            np.array(cam.render(), copy=True)
+        else:
+            env.physics.render(64, 64, camera_id=spec.camera)
+    return (steps - WARMUP) / (clock() - t0)
+
+
+def suite_loop(task: str, steps: int) -> float:
+    env = gym.make(f"OOD/{task}-Train-v0")
+    env.reset(seed=0)
+    acts = actions(steps, env.action_space.shape[0])
+    t0 = 0.0
+    for i, a in enumerate(acts):
+        if i == WARMUP:
+            t0 = clock()
+        _, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            env.reset()
+    return (steps - WARMUP) / (clock() - t0)
+
+
+def vector_loop(num_envs: int, steps: int) -> float:
+    """Total env steps/s of an AsyncVectorEnv (spawn workers) with `num_envs` workers.
+
+    Always wall time: the work happens in the worker processes."""
+    envs = gym.make_vec("OOD/WalkerWalk-Train-v0", num_envs=num_envs,
+                        vectorization_mode="async", vector_kwargs={"context": "spawn"})
+    envs.reset(seed=0)
+    acts = actions(steps, envs.single_action_space.shape[0])
+    for a in acts[:10]:  # warm up the workers' GL contexts
+        envs.step(np.repeat(a[None], num_envs, 0))
+    t0 = time.perf_counter()
+    for a in acts:
+        envs.step(np.repeat(a[None], num_envs, 0))
+    rate = steps * num_envs / (time.perf_counter() - t0)
+    envs.close()
+    return rate
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu")
+    args = ap.parse_args()
+    global clock
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
+    results: dict = {"steps": args.steps, "reps": args.reps, "clock": args.clock, "tasks": {}}
+    for task in TASKS:
+        runs = {"raw_render": [], "raw_camera": [], "suite": []}
+        for _ in range(args.reps):
+            runs["raw_render"].append(raw_loop(task, args.steps, persistent=False))
+            runs["raw_camera"].append(raw_loop(task, args.steps, persistent=True))
+            runs["suite"].append(suite_loop(task, args.steps))
+        med = {k: statistics.median(v) for k, v in runs.items()}
+        best_raw = max(med["raw_render"], med["raw_camera"])
+        med["overhead_vs_best_raw_pct"] = 100.0 * (best_raw / med["suite"] - 1.0)
+        results["tasks"][task] = med
+        print(f"{task:12s} raw(physics.render) {med['raw_render']:6.1f}  raw(Camera) "
+              f"{med['raw_camera']:6.1f}  suite {med['suite']:6.1f} agent steps/s  "
+              f"overhead {med['overhead_vs_best_raw_pct']:+.1f} %", flush=True)
+    one = [vector_loop(1, args.steps) for _ in range(args.reps)]
+    two = [vector_loop(2, args.steps) for _ in range(args.reps)]
+    results["async"] = {"1_worker": statistics.median(one), "2_workers": statistics.median(two)}
+    results["async"]["speedup"] = results["async"]["2_workers"] / results["async"]["1_worker"]
+    print(f"AsyncVectorEnv WalkerWalk: 1 worker {results['async']['1_worker']:.1f}, "
+          f"2 workers {results['async']['2_workers']:.1f} env steps/s "
+          f"(x{results['async']['speedup']:.2f})")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
