@@ -1,0 +1,36 @@
+"""The shared evaluator: agent plug-ins, the protocols, the runner, the results store.
+
+Public API (lazily imported)::
+
+    from ood_suite.evaluator import Agent, JobSpec, resolve, run_job, RunOptions
+    job = resolve(JobSpec("random", "OOD/ReacherHard-UnseenView-v0", "zeroshot-a", "smoke", 0))
+    result = run_job(job, RunOptions(runs_dir="runs"))     # metrics, phases, timings
+
+The command line is ``ood-eval`` (:mod:`ood_suite.evaluator.cli`).
+"""
+from __future__ import annotations
+
+import importlib
+
+from ood_suite.evaluator.agent import (ADAPT_A, ADAPT_B, EVAL, EVALUATE, EXPLORE,  # noqa: F401
+                                       LEARNING_PHASES, PHASES, PRETRAIN, SCRATCH, Agent)
+
+_LAZY = {
+    "BUDGETS": "budgets", "budget": "budgets",
+    "PROTOCOLS": "protocols", "JobSpec": "protocols", "Job": "protocols",
+    "resolve": "protocols", "Stage": "protocols",
+    "run_job": "runner", "RunOptions": "runner",
+    "ResultsStore": "store", "StoreError": "store",
+    "SequenceReplay": "replay",
+    "load_agent": ("registry", "load"), "available_agents": ("registry", "available"),
+}
+
+__all__ = ["Agent", "PHASES", "PRETRAIN", "ADAPT_A", "ADAPT_B", "SCRATCH", "EVALUATE",
+           "EXPLORE", "EVAL", "LEARNING_PHASES", *_LAZY]
+
+
+def __getattr__(name: str):
+    if name not in _LAZY:
+        raise AttributeError(f"module 'ood_suite.evaluator' has no attribute {name!r}")
+    mod, attr = (_LAZY[name], name) if isinstance(_LAZY[name], str) else _LAZY[name]
+    return getattr(importlib.import_module(f"ood_suite.evaluator.{mod}"), attr)

@@ -1,0 +1,385 @@
+"""Where jobs run: in-process, a local pool of ``spawn`` processes, or Ray tasks.
+
+Every backend sends the driver three kinds of events — ``progress``, ``result`` and
+``error`` — and the driver (:func:`run_grid`) is the only process that writes the
+results store. Workers run :func:`ood_suite.evaluator.runner.run_job` on a job's
+``to_dict()``, so nothing but plain data crosses process boundaries.
+
+- ``local`` with ``workers >= 1``: one fresh ``spawn`` process per job (a crash or a
+  segfault fails that job only; the child gets SIGKILL if the driver dies, so a killed
+  evaluator leaves nothing running). ``workers == 0`` runs jobs in the driver (debugging).
+- ``ray``: one ``@ray.remote`` task per job and a ``ray.wait`` loop; ``ray.init`` gets
+  ``address="local"`` unless an address is given (a stale cluster file otherwise makes
+  it fail), the dashboard off, and a local instance bound to 127.0.0.1. Ray is the
+  optional extra ``ood-suite[ray]``.
+"""
+from __future__ import annotations
+
+import collections
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import signal
+import sys
+import time
+import traceback
+from typing import Any, Callable, Iterable
+
+from ood_suite.evaluator.protocols import Job
+from ood_suite.evaluator.runner import RunOptions, estimate_total_steps, run_job
+
+_ENV_DEFAULTS = {"MUJOCO_GL": "egl", "OMP_WAIT_POLICY": "PASSIVE"}
+
+
+class BackendError(RuntimeError):
+    """A backend cannot start (the CLI turns it into exit code 2)."""
+
+
+def _worker_env() -> None:
+    for k, v in _ENV_DEFAULTS.items():
+        os.environ.setdefault(k, v)
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Linux: SIGKILL this process when the driver dies (no orphaned jobs writing on)."""
+    try:
+        import ctypes
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except Exception:
+        pass
+    if os.getppid() != parent_pid:  # the driver died before prctl took effect
+        os._exit(1)
+
+
+def _options(opts: dict, progress: Callable | None) -> RunOptions:
+    return RunOptions(progress=progress, **opts)
+
+
+def _local_worker(job: dict, opts: dict, events, parent_pid: int) -> None:
+    _die_with_parent(parent_pid)
+    _worker_env()
+    key = _key_of(job)
+    try:
+        res = run_job(job, _options(opts, lambda d: events.put(("progress", key, d))))
+        events.put(("result", key, res))
+    except BaseException:
+        events.put(("error", key, traceback.format_exc()))
+
+
+def _key_of(job: dict) -> str:
+    return Job.from_dict(job).key_str
+
+
+class InlineBackend:
+    """Runs each job in the driver process, one at a time (``--workers 0``)."""
+
+    capacity = 1
+
+    def __init__(self, opts: dict):
+        self.opts = opts
+        self.todo: collections.deque = collections.deque()
+        self.events: list = []
+
+    def submit(self, key: str, job: dict) -> None:
+        self.todo.append((key, job))
+
+    def poll(self, timeout: float) -> list[tuple[str, str, Any]]:
+        if not self.todo:
+            return []
+        key, job = self.todo.popleft()
+        out: list = []
+        try:
+            res = run_job(job, _options(self.opts, lambda d: self._live(key, d)))
+            out.append(("result", key, res))
+        except Exception:
+            out.append(("error", key, traceback.format_exc()))
+        return out
+
+    def _live(self, key: str, d: dict) -> None:
+        if self.on_progress is not None:
+            self.on_progress(key, d)
+
+    on_progress: Callable | None = None
+
+    def shutdown(self, abort: bool = False) -> None:
+        pass
+
+
+class LocalBackend:
+    """A pool of ``workers`` concurrent ``spawn`` processes, one per job."""
+
+    def __init__(self, workers: int, opts: dict):
+        self.capacity = max(1, int(workers))
+        self.opts = opts
+        self.ctx = mp.get_context("spawn")
+        self.events = self.ctx.Queue()
+        self.procs: dict[str, mp.process.BaseProcess] = {}
+        self.resolved: set[str] = set()
+
+    def submit(self, key: str, job: dict) -> None:
+        _worker_env()  # the child inherits the environment before importing mujoco
+        p = self.ctx.Process(target=_local_worker, args=(job, self.opts, self.events, os.getpid()),
+                             name=f"ood-eval-job-{key[:8]}", daemon=False)
+        p.start()
+        self.procs[key] = p
+
+    def _drain(self, out: list, timeout: float) -> None:
+        try:
+            ev = self.events.get(timeout=timeout)
+        except queue_mod.Empty:
+            return
+        out.append(ev)
+        while True:
+            try:
+                out.append(self.events.get_nowait())
+            except queue_mod.Empty:
+                return
+
+    def poll(self, timeout: float) -> list[tuple[str, str, Any]]:
+        out: list = []
+        self._drain(out, timeout)
+        for kind, key, _ in out:
+            if kind in ("result", "error"):
+                self.resolved.add(key)
+        for key, p in list(self.procs.items()):
+            if key in self.resolved:
+                p.join(timeout=30)
+                del self.procs[key]
+            elif not p.is_alive():
+                p.join()
+                more: list = []
+                self._drain(more, 1.0)  # a result may still be in the pipe
+                out.extend(more)
+                if not any(k == key and kind in ("result", "error") for kind, k, _ in more):
+                    code = p.exitcode
+                    why = (f"signal {signal.Signals(-code).name}" if code and code < 0
+                           else f"exit code {code}")
+                    out.append(("error", key, f"worker process died ({why}) without a result"))
+                self.resolved.add(key)
+                del self.procs[key]
+        return out
+
+    def shutdown(self, abort: bool = False) -> None:
+        for p in self.procs.values():
+            if abort and p.is_alive():
+                p.kill()
+            p.join(timeout=10)
+        self.procs.clear()
+
+
+def _ray_job(job: dict, opts: dict, progress_queue) -> dict:
+    _worker_env()
+    key = _key_of(job)
+
+    def progress(d: dict) -> None:
+        try:
+            progress_queue.put_nowait((key, d))
+        except Exception:
+            pass
+    try:
+        return {"result": run_job(job, _options(opts, progress))}
+    except BaseException:
+        return {"error": traceback.format_exc()}
+
+
+class RayBackend:
+    """One Ray task per job; the driver waits with ``ray.wait`` and writes the results."""
+
+    def __init__(self, workers: int, address: str | None, opts: dict):
+        try:
+            import ray
+            from ray.util.queue import Queue
+        except ImportError:
+            raise BackendError("--backend ray needs Ray: pip install 'ood-suite[ray]'") from None
+        self.ray = ray
+        self.opts = opts
+        _worker_env()
+        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True,
+                                  "runtime_env": {"env_vars": dict(_ENV_DEFAULTS)}}
+        if address:
+            kwargs["address"] = address
+        else:
+            kwargs.update(address="local", _node_ip_address="127.0.0.1",
+                          num_cpus=max(1, int(workers or os.cpu_count() or 1)))
+        self.started = not ray.is_initialized()
+        if self.started:
+            try:
+                ray.init(**kwargs)
+            except Exception as e:
+                raise BackendError(f"ray.init failed: {type(e).__name__}: {e}") from None
+        total = int(ray.cluster_resources().get("CPU", 1))
+        self.capacity = max(1, int(workers) if workers else total)
+        self.progress = Queue(actor_options={"num_cpus": 0})
+        self.remote = ray.remote(num_cpus=1, max_retries=0)(_ray_job)
+        self.refs: dict[Any, str] = {}
+
+    def submit(self, key: str, job: dict) -> None:
+        self.refs[self.remote.remote(job, self.opts, self.progress)] = key
+
+    def poll(self, timeout: float) -> list[tuple[str, str, Any]]:
+        out: list = []
+        if self.refs:
+            ready, _ = self.ray.wait(list(self.refs), num_returns=1, timeout=timeout)
+            ready += self.ray.wait([r for r in self.refs if r not in ready],
+                                   num_returns=len(self.refs) - len(ready), timeout=0)[0] \
+                if len(self.refs) > len(ready) else []
+        else:
+            ready = []
+        try:
+            while True:
+                key, d = self.progress.get_nowait()
+                out.append(("progress", key, d))
+        except Exception:
+            pass
+        for ref in ready:
+            key = self.refs.pop(ref)
+            try:
+                res = self.ray.get(ref)
+            except Exception as e:  # worker crashed, task cancelled, ...
+                out.append(("error", key, f"Ray task failed: {type(e).__name__}: {e}"))
+                continue
+            if "error" in res:
+                out.append(("error", key, res["error"]))
+            else:
+                out.append(("result", key, res["result"]))
+        return out
+
+    def shutdown(self, abort: bool = False) -> None:
+        if abort:
+            for ref in self.refs:
+                try:
+                    self.ray.cancel(ref, force=True)
+                except Exception:
+                    pass
+        if self.started:
+            self.ray.shutdown()
+
+
+def make_backend(name: str, workers: int, address: str | None, opts: dict):
+    if name == "local":
+        return InlineBackend(opts) if int(workers) == 0 else LocalBackend(workers, opts)
+    if name == "ray":
+        return RayBackend(workers, address, opts)
+    raise BackendError(f"unknown backend {name!r}; available: local, ray")
+
+
+# -- the driver ----------------------------------------------------------------------
+class _Progress:
+    """The driver's bar: env steps over the grid, steps/s, updates/s, ETA, last return."""
+
+    def __init__(self, total: int, jobs: int, enabled: bool):
+        self.enabled = enabled
+        self.jobs, self.done, self.failed = jobs, 0, 0
+        self.seen: dict[str, int] = {}
+        self.updates: dict[str, int] = {}
+        self.last_return: float | None = None
+        self.t0 = time.monotonic()
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+            self.bar = tqdm(total=max(total, 1), unit="step", unit_scale=True,
+                            dynamic_ncols=True, file=sys.stderr, smoothing=0.1,
+                            desc="ood-eval")
+            self._postfix()
+
+    def _postfix(self) -> None:
+        if self.bar is None:
+            return
+        dt = max(time.monotonic() - self.t0, 1e-9)
+        upd = sum(self.updates.values()) / dt
+        ret = "-" if self.last_return is None else f"{self.last_return:.4g}"
+        self.bar.set_postfix_str(f"jobs {self.done + self.failed}/{self.jobs}"
+                                 f"{f' ({self.failed} failed)' if self.failed else ''}, "
+                                 f"{upd:.3g} upd/s, return {ret}", refresh=False)
+
+    def update(self, key: str, d: dict) -> None:
+        steps = int(d.get("steps", 0))
+        delta = steps - self.seen.get(key, 0)
+        self.seen[key] = steps
+        self.updates[key] = int(d.get("updates", 0))
+        if d.get("last_return") is not None:
+            self.last_return = float(d["last_return"])
+        if self.bar is not None:
+            if delta > 0:
+                self.bar.update(delta)
+            self._postfix()
+            self.bar.refresh()
+
+    def finish(self, key: str, total: int, failed: bool) -> None:
+        self.failed += failed
+        self.done += not failed
+        if not failed:
+            self.update(key, {"steps": max(total, self.seen.get(key, 0)),
+                              "updates": self.updates.get(key, 0)})
+        elif self.bar is not None:
+            self._postfix()
+            self.bar.refresh()
+
+    def write(self, msg: str) -> None:
+        if self.bar is not None:
+            self.bar.write(msg, file=sys.stderr)
+        else:
+            print(msg, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_grid(jobs: Iterable[Job], store, backend, *, force: bool = False,
+             progress: bool = False, runs_dir: str = "runs") -> dict[str, list[Job]]:
+    """Run every job of the grid not yet done; returns {"done", "skipped", "failed"}."""
+    jobs = list(jobs)
+    out: dict[str, list[Job]] = {"done": [], "skipped": [], "failed": []}
+    todo = []
+    seen = set()
+    for job in jobs:
+        if job.key in seen:
+            continue
+        seen.add(job.key)
+        row = store.get(job.key)
+        if row is not None and row["status"] == "done" and not force:
+            out["skipped"].append(job)
+        else:
+            todo.append(job)
+    totals = {j.key_str: estimate_total_steps(j) for j in todo}
+    bar = _Progress(sum(totals.values()), len(todo), progress)
+    if isinstance(backend, InlineBackend):
+        backend.on_progress = bar.update
+    pending = collections.deque(todo)
+    running: dict[str, Job] = {}
+    try:
+        while pending or running:
+            while pending and len(running) < backend.capacity:
+                job = pending.popleft()
+                store.mark_running(job.key, job.to_dict(),
+                                   os.path.join(runs_dir, "jobs", job.dirname))
+                backend.submit(job.key_str, job.to_dict())
+                running[job.key_str] = job
+            for kind, key, payload in backend.poll(0.5):
+                job = running.get(key)
+                if job is None:
+                    continue
+                if kind == "progress":
+                    bar.update(key, payload)
+                elif kind == "result":
+                    store.mark_done(job.key, payload)
+                    out["done"].append(job)
+                    del running[key]
+                    bar.finish(key, totals[key], failed=False)
+                elif kind == "error":
+                    store.mark_failed(job.key, str(payload))
+                    out["failed"].append(job)
+                    del running[key]
+                    bar.finish(key, totals[key], failed=True)
+                    last = str(payload).strip().splitlines()[-1] if payload else "?"
+                    bar.write(f"ood-eval: job failed: {job.spec.agent} {job.spec.env_id} "
+                              f"{job.protocol} seed {job.spec.seed}: {last}")
+    except BaseException:
+        backend.shutdown(abort=True)
+        bar.close()
+        raise
+    backend.shutdown()
+    bar.close()
+    return out

@@ -1,0 +1,292 @@
+"""``ood-eval``: run agents through the benchmark's protocols and show the results.
+
+    ood-eval --agent random --env OOD/ReacherHard-UnseenView-v0 --budget smoke --seeds 0 1 2
+    ood-eval --agent dreamsac --suite reacherhard --protocol zeroshot-a fewshot-b --budget cpu
+    ood-eval agents                      # installed agents
+    ood-eval results --csv out.csv       # the stored results as a table, and exports
+    ood-eval budgets | protocols | suites
+
+Exit codes: 0 all jobs done, 1 some job failed (the others ran), 2 bad input (unknown
+agent, env, budget, protocol, setting or flag; unusable results file), 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+from typing import Any, Sequence
+
+EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
+SUBCOMMANDS = ("run", "agents", "results", "budgets", "protocols", "suites")
+DEFAULT_RESULTS = os.path.join("runs", "results.sqlite")
+
+
+class UsageError(Exception):
+    """Bad input: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit code 2
+        raise UsageError(f"{message} (see {self.prog} --help)")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="ood-eval", description="Run agents through the OOD suite's protocols "
+                "and store every result (BENCHMARK.md, 'Protocols').")
+    sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
+
+    r = sub.add_parser("run", help="run a grid of jobs (the default subcommand)")
+    r.add_argument("--agent", nargs="+", required=True, metavar="NAME",
+                   help="registered agent name(s) (`ood-eval agents`) or module:Class")
+    r.add_argument("--env", nargs="+", default=[], metavar="ID", help="target env ID(s)")
+    r.add_argument("--suite", nargs="+", default=[], metavar="NAME",
+                   help="named grid(s) of envs and seeds (`ood-eval suites`)")
+    r.add_argument("--protocol", nargs="+", default=None, metavar="P",
+                   help="protocol(s) (`ood-eval protocols`); default: each agent's own")
+    r.add_argument("--budget", default="smoke", help="smoke | cpu | paper (default smoke)")
+    r.add_argument("--seeds", nargs="+", type=int, default=None, metavar="S",
+                   help="training seeds (default: the suite's, else 0)")
+    r.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="override a budget field or agent setting (repeatable)")
+    r.add_argument("--backend", choices=("local", "ray"), default="local")
+    r.add_argument("--ray-address", default=None,
+                   help="Ray cluster address (default: start a local instance)")
+    r.add_argument("--workers", type=int, default=1,
+                   help="concurrent jobs (local: processes; 0 = in this process)")
+    r.add_argument("--results", default=DEFAULT_RESULTS,
+                   help=f"results database (default {DEFAULT_RESULTS})")
+    r.add_argument("--runs-dir", default=None,
+                   help="checkpoints, logs and TensorBoard (default: beside --results)")
+    r.add_argument("--no-resume", action="store_true",
+                   help="discard checkpoints of unfinished jobs (done jobs are still skipped)")
+    r.add_argument("--force", action="store_true", help="rerun jobs that are already done")
+    r.add_argument("--no-stage-cache", action="store_true",
+                   help="do not share identical phases (e.g. a pretraining) between jobs")
+    r.add_argument("--no-tensorboard", action="store_true")
+    r.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (also off when stderr is not a terminal)")
+
+    sub.add_parser("agents", help="list the installed agents")
+
+    s = sub.add_parser("results", help="print stored results; export CSV / JSONL")
+    s.add_argument("--results", default=DEFAULT_RESULTS)
+    s.add_argument("--csv", metavar="PATH", help="write the rows as CSV ('-' = stdout)")
+    s.add_argument("--jsonl", metavar="PATH", help="write the rows as JSONL ('-' = stdout)")
+    for col in ("agent", "env", "protocol", "budget", "status"):
+        s.add_argument(f"--{col}", nargs="+", default=None)
+    s.add_argument("--seeds", nargs="+", type=int, default=None)
+    s.add_argument("--aggregate", action="store_true",
+                   help="mean and std over seeds per agent, env, protocol and budget")
+
+    sub.add_parser("budgets", help="print the budgets table")
+    sub.add_parser("protocols", help="list the protocols")
+    sub.add_parser("suites", help="list the named grids")
+    return p
+
+
+# -- helpers ---------------------------------------------------------------------------
+def _err(msg: str) -> None:
+    print(f"ood-eval: error: {msg}", file=sys.stderr, flush=True)
+
+
+def check_env_id(env_id: str) -> None:
+    """UsageError unless ``env_id`` is a registered Gymnasium ID."""
+    import gymnasium as gym
+    import ood_suite  # noqa: F401  (registers the suite's IDs)
+    bare = env_id
+    if ":" in env_id:
+        module, bare = env_id.split(":", 1)
+        try:
+            importlib.import_module(module)
+        except Exception as e:
+            raise UsageError(f"unknown env {env_id!r}: cannot import {module!r} ({e})") from None
+    try:
+        gym.spec(bare)
+    except Exception:
+        import difflib
+        near = difflib.get_close_matches(bare, list(gym.registry), n=3, cutoff=0.6)
+        hint = f"; did you mean {', '.join(near)}?" if near else "; see `ood-suite list`"
+        raise UsageError(f"unknown env {env_id!r}{hint}") from None
+
+
+def _print(text: str) -> None:
+    sys.stdout.write(text if text.endswith("\n") else text + "\n")
+    sys.stdout.flush()
+
+
+# -- subcommands ---------------------------------------------------------------------
+def cmd_agents(_: argparse.Namespace) -> int:
+    from ood_suite.evaluator import registry, store
+    infos = registry.describe()
+    if not infos:
+        _print("no agents installed (entry-point group ood_suite.agents)")
+        return 0
+    rows = [{"name": i.name, "target": i.target, "protocol": i.default_protocol,
+             "description": i.summary} for i in infos]
+    _print(store.format_table(rows, ("name", "target", "protocol", "description")))
+    return 0
+
+
+def cmd_budgets(_: argparse.Namespace) -> int:
+    from ood_suite.evaluator import budgets
+    _print(budgets.markdown_table())
+    return 0
+
+
+def cmd_protocols(_: argparse.Namespace) -> int:
+    from ood_suite.evaluator import protocols, store
+    rows = [{"protocol": p.name, "stages": " -> ".join(f"{ph}({w})" for ph, w in p.stages),
+             "summary": p.summary} for p in protocols.PROTOCOLS.values()]
+    rows += [{"protocol": a, "stages": f"= {t}", "summary": "alias"}
+             for a, t in protocols.ALIASES.items()]
+    _print(store.format_table(rows, ("protocol", "stages", "summary")))
+    return 0
+
+
+def cmd_suites(_: argparse.Namespace) -> int:
+    from ood_suite.evaluator import store, suites
+    rows = [{"suite": n, "envs": len(s["envs"]), "seeds": " ".join(map(str, s["seeds"])),
+             "description": s["doc"]} for n, s in sorted(suites.all_suites().items())]
+    _print(store.format_table(rows, ("suite", "envs", "seeds", "description")))
+    return 0
+
+
+def cmd_results(a: argparse.Namespace) -> int:
+    from ood_suite.evaluator import store as S
+    db = S.ResultsStore(a.results, create=False, readonly=True)
+    try:
+        rows = db.rows(agent=a.agent, env=a.env, protocol=a.protocol, budget=a.budget,
+                       status=a.status, seed=a.seeds)
+    finally:
+        db.close()
+    for path, fmt in ((a.csv, S.to_csv), (a.jsonl, S.to_jsonl)):
+        if path:
+            text = fmt(rows)
+            if path == "-":
+                sys.stdout.write(text)
+            else:
+                with open(path, "w", newline="") as f:
+                    f.write(text)
+                print(f"ood-eval: wrote {len(rows)} rows to {path}", file=sys.stderr)
+    if a.csv == "-" or a.jsonl == "-":
+        return 0
+    if a.aggregate:
+        _print(S.format_table(S.aggregate(rows), ("agent", "env", "protocol", "budget", "seeds",
+                                                   "return_mean", "return_std", "success_rate")))
+    else:
+        _print(S.format_table(rows) if rows else f"no results in {a.results}")
+    return 0
+
+
+def build_grid(a: argparse.Namespace) -> list:
+    """Resolve the run arguments into jobs (UsageError on any bad input)."""
+    from ood_suite.evaluator import budgets, protocols, registry, suites
+    if a.budget not in budgets.BUDGETS:
+        raise UsageError(f"unknown budget {a.budget!r}; available: {', '.join(budgets.BUDGETS)}")
+    if a.workers < 0:
+        raise UsageError(f"--workers {a.workers}: must be >= 0")
+    classes = {}
+    for name in a.agent:
+        try:
+            classes[name] = registry.load(name)
+        except registry.AgentNotFound as e:
+            raise UsageError(str(e)) from None
+    envs, seeds = list(a.env), None
+    for name in a.suite:
+        try:
+            s = suites.suite(name)
+        except KeyError as e:
+            raise UsageError(str(e.args[0])) from None
+        envs += [e for e in s["envs"] if e not in envs]
+        seeds = seeds or list(s["seeds"])
+    if not envs:
+        raise UsageError("no env: give --env ID [ID ...] or --suite NAME")
+    for env_id in envs:
+        check_env_id(env_id)
+    seeds = a.seeds if a.seeds is not None else (seeds or [0])
+    if any(s < 0 for s in seeds):
+        raise UsageError(f"--seeds {seeds}: seeds must be >= 0")
+    try:
+        overrides = protocols.parse_overrides(a.set)
+        jobs = []
+        for name, cls in classes.items():
+            protos = a.protocol or [getattr(cls, "default_protocol", "zeroshot-a")]
+            protos = [protocols.canonical_protocol(p) for p in protos]
+            for env_id in envs:
+                for proto in protos:
+                    for seed in seeds:
+                        spec = protocols.JobSpec(name, env_id, proto, a.budget, int(seed),
+                                                 overrides)
+                        jobs.append(protocols.resolve(spec, cls))
+    except protocols.ConfigError as e:
+        raise UsageError(str(e)) from None
+    return jobs
+
+
+def cmd_run(a: argparse.Namespace) -> int:
+    from ood_suite.evaluator import backends, store as S
+    from ood_suite.evaluator.checkpoint import FileLock
+    jobs = build_grid(a)
+    runs_dir = a.runs_dir or os.path.dirname(os.path.abspath(a.results))
+    db = S.ResultsStore(a.results)
+    lock = FileLock(os.path.abspath(a.results) + ".lock")
+    if not lock.acquire(timeout=0):
+        db.close()
+        raise UsageError(f"another ood-eval is running on {a.results} (lock "
+                         f"{a.results}.lock); wait for it or use another --results")
+    try:
+        opts = {"runs_dir": runs_dir, "resume": not a.no_resume,
+                "tensorboard": not a.no_tensorboard, "stage_cache": not a.no_stage_cache}
+        try:
+            backend = backends.make_backend(a.backend, a.workers, a.ray_address, opts)
+        except backends.BackendError as e:
+            raise UsageError(str(e)) from None
+        progress = (not a.no_progress) and sys.stderr.isatty()
+        out = backends.run_grid(jobs, db, backend, force=a.force, progress=progress,
+                                runs_dir=runs_dir)
+        rows = [db.get(j.key) for j in jobs]
+        _print(S.format_table([r for r in rows if r is not None]))
+    finally:
+        lock.release()
+        db.close()
+    n_done, n_skip, n_fail = len(out["done"]), len(out["skipped"]), len(out["failed"])
+    print(f"ood-eval: {n_done} done, {n_skip} already done (skipped), {n_fail} failed; "
+          f"results in {a.results}", file=sys.stderr)
+    return EXIT_FAILED if n_fail else 0
+
+
+COMMANDS = {"run": cmd_run, "agents": cmd_agents, "results": cmd_results,
+            "budgets": cmd_budgets, "protocols": cmd_protocols, "suites": cmd_suites}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in SUBCOMMANDS + ("-h", "--help"):
+        argv = ["run"] + argv
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    from ood_suite.evaluator.store import StoreError
+    try:
+        a = _parser().parse_args(argv)
+        if a.cmd is None:
+            _parser().print_help()
+            return EXIT_USAGE
+        return COMMANDS[a.cmd](a)
+    except UsageError as e:
+        _err(str(e))
+        return EXIT_USAGE
+    except StoreError as e:
+        _err(str(e))
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        _err("interrupted; unfinished jobs resume from their checkpoints on the next run")
+        return EXIT_INTERRUPTED
+
+
+def entry() -> None:  # pragma: no cover
+    sys.exit(main())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,248 @@
+"""The protocols of the benchmark (supplementary Algorithm 1 and §8.1) and job resolution.
+
+A job is (agent, target env, protocol, budget, seed, overrides). Its protocol expands
+into stages, each a phase run on one env:
+
+==============  ===========================================================  ==========
+protocol        stages                                                       reward
+==============  ===========================================================  ==========
+zeroshot-a      pretrain(Train) -> adapt_a(Train) -> evaluate(target)        adapt only
+zeroshot-b      pretrain(Train) -> adapt_b(Train) -> evaluate(target)        adapt only
+fewshot-a       pretrain(Train) -> adapt_a(target) -> evaluate(target)       adapt only
+fewshot-b       pretrain(Train) -> adapt_b(target) -> evaluate(target)       adapt only
+oracle          scratch(target) -> evaluate(target)                          scratch
+==============  ===========================================================  ==========
+
+"Train" is the target's training counterpart in the catalog (``DistTrain`` for
+``UnseenDist``); an env outside the catalog is its own Train env. Aliases: ``zeroshot``
+= ``zeroshot-a`` (adaptation on Train is in-distribution: mode A), ``fewshot`` =
+``fewshot-b`` (adaptation on the shifted env: mode B), ``scratch`` = ``oracle``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from ood_suite.evaluator import budgets as B
+from ood_suite.evaluator.agent import (ADAPT_A, ADAPT_B, EVALUATE, PRETRAIN, SCRATCH)
+
+#: bump when the evaluator changes what a job computes (part of the code version)
+EVALUATOR_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class Protocol:
+    name: str
+    stages: tuple[tuple[str, str], ...]   # (phase, "train" | "target")
+    summary: str
+
+
+PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (
+    Protocol("zeroshot-a", ((PRETRAIN, "train"), (ADAPT_A, "train"), (EVALUATE, "target")),
+             "reward-free pretraining and mode-A adaptation on Train; evaluated on the "
+             "target, never seen"),
+    Protocol("zeroshot-b", ((PRETRAIN, "train"), (ADAPT_B, "train"), (EVALUATE, "target")),
+             "reward-free pretraining and mode-B adaptation on Train; evaluated on the "
+             "target, never seen"),
+    Protocol("fewshot-a", ((PRETRAIN, "train"), (ADAPT_A, "target"), (EVALUATE, "target")),
+             "reward-free pretraining on Train; mode-A adaptation on the target; "
+             "evaluated on the target"),
+    Protocol("fewshot-b", ((PRETRAIN, "train"), (ADAPT_B, "target"), (EVALUATE, "target")),
+             "reward-free pretraining on Train; mode-B adaptation on the target; "
+             "evaluated on the target"),
+    Protocol("oracle", ((SCRATCH, "target"), (EVALUATE, "target")),
+             "trained from scratch on the target with its reward (upper bound, §8.1)"),
+)}
+ALIASES = {"zeroshot": "zeroshot-a", "fewshot": "fewshot-b", "scratch": "oracle"}
+
+_STEPS_FIELD = {PRETRAIN: "pretrain_steps", ADAPT_A: "adapt_steps", ADAPT_B: "adapt_steps",
+                SCRATCH: "scratch_steps", EVALUATE: "eval_episodes"}
+
+
+class ConfigError(ValueError):
+    """Bad protocol, override or env (the CLI turns it into exit code 2)."""
+
+
+def canonical_protocol(name: str) -> str:
+    name = ALIASES.get(name, name)
+    if name not in PROTOCOLS:
+        have = ", ".join(list(PROTOCOLS) + [f"{a} (={t})" for a, t in ALIASES.items()])
+        raise ConfigError(f"unknown protocol {name!r}; available: {have}")
+    return name
+
+
+def train_env_of(env_id: str) -> str:
+    """The env an agent trains on before facing ``env_id`` (itself outside the catalog)."""
+    try:
+        from ood_suite import catalog
+    except ImportError:  # pragma: no cover - the catalog ships with ood_suite
+        return env_id
+    try:
+        return catalog.entry(env_id).train_id
+    except KeyError:
+        return env_id
+
+
+@dataclass(frozen=True)
+class Stage:
+    phase: str
+    env_id: str
+    steps: int      # env steps (agent steps summed over envs); episodes for EVALUATE
+    rewarded: bool  # batches carry the extrinsic reward
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"phase": self.phase, "env": self.env_id, "steps": self.steps,
+                "rewarded": self.rewarded}
+
+
+def plan(protocol: str, env_id: str, config: Mapping[str, Any]) -> list[Stage]:
+    """The stages of ``protocol`` for target ``env_id`` (learning stages of 0 steps dropped)."""
+    proto = PROTOCOLS[canonical_protocol(protocol)]
+    train = train_env_of(env_id)
+    out = []
+    for phase, where in proto.stages:
+        steps = int(config[_STEPS_FIELD[phase]])
+        if steps == 0 and phase != EVALUATE:
+            continue
+        out.append(Stage(phase, train if where == "train" else env_id, steps,
+                         rewarded=phase not in (PRETRAIN, EVALUATE)))
+    return out
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` value: a JSON literal (number, true/false, null, list, dict) or a string."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def parse_overrides(items: list[str] | None) -> tuple[tuple[str, Any], ...]:
+    out = []
+    for item in items or []:
+        key, sep, val = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"bad --set {item!r}; expected KEY=VALUE")
+        out.append((key.strip(), parse_value(val.strip())))
+    return tuple(out)
+
+
+def resolve_config(agent_cls: type, budget: str, overrides: tuple[tuple[str, Any], ...] = ()
+                   ) -> dict[str, Any]:
+    """Budget < agent's ``default_config(budget)`` < command-line overrides."""
+    cfg = B.budget(budget)
+    agent_cfg = dict(agent_cls.default_config(budget) or {})
+    bad = sorted(set(agent_cfg) & set(B.PROTOCOL_FIELDS))
+    if bad:
+        raise ConfigError(f"agent {agent_cls.__name__}.default_config may not set the "
+                          f"protocol fields {', '.join(bad)}")
+    cfg.update(agent_cfg)
+    cfg.setdefault("obs_mode", getattr(agent_cls, "obs_mode", "pixels"))
+    cfg.setdefault("env_kwargs", {})
+    for key, value in overrides:
+        if key not in cfg:
+            raise ConfigError(f"unknown setting {key!r}; budget fields: "
+                              f"{', '.join(B.FIELDS)}; also obs_mode, env_kwargs and the "
+                              f"agent's: {', '.join(sorted(set(agent_cfg))) or 'none'}")
+        cfg[key] = value
+    try:
+        cfg = B.validate(cfg)
+    except B.BudgetError as e:
+        raise ConfigError(str(e)) from None
+    if cfg["obs_mode"] not in ("pixels", "state", "both"):
+        raise ConfigError(f"obs_mode={cfg['obs_mode']!r}; valid: pixels, state, both")
+    if not isinstance(cfg["env_kwargs"], dict):
+        raise ConfigError("env_kwargs must be a JSON object, e.g. env_kwargs='{\"size\": 64}'")
+    return cfg
+
+
+def hashed_config(config: Mapping[str, Any]) -> dict[str, Any]:
+    """The part of a config that can change results (runtime fields dropped)."""
+    return {k: v for k, v in config.items() if k not in B.RUNTIME_FIELDS}
+
+
+def digest(obj: Any, n: int = 16) -> str:
+    blob = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:n]
+
+
+def code_version(agent_cls: type) -> str:
+    import ood_suite
+    return (f"ood_suite {ood_suite.__version__}; evaluator {EVALUATOR_VERSION}; "
+            f"agent {getattr(agent_cls, 'version', '0')}")
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """What the user asks for; :func:`resolve` turns it into a :class:`Job`."""
+    agent: str
+    env_id: str
+    protocol: str
+    budget: str
+    seed: int
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+
+@dataclass(frozen=True)
+class Job:
+    spec: JobSpec
+    agent_target: str
+    protocol: str
+    config: Mapping[str, Any]
+    stages: tuple[Stage, ...]
+    code_version: str
+    config_hash: str
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def key(self) -> tuple:
+        s = self.spec
+        return (s.agent, s.env_id, self.protocol, s.budget, s.seed, self.code_version,
+                self.config_hash)
+
+    @property
+    def key_str(self) -> str:
+        return digest(list(self.key), 20)
+
+    @property
+    def dirname(self) -> str:
+        safe = lambda t: re.sub(r"[^A-Za-z0-9_.-]+", "_", t)  # noqa: E731
+        s = self.spec
+        return (f"{safe(s.agent)}/{safe(s.env_id)}/"
+                f"{self.protocol}-{s.budget}-s{s.seed}-{self.key_str[:12]}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"agent": self.spec.agent, "env": self.spec.env_id, "protocol": self.protocol,
+                "budget": self.spec.budget, "seed": self.spec.seed,
+                "overrides": [list(kv) for kv in self.spec.overrides],
+                "agent_target": self.agent_target, "config": dict(self.config),
+                "stages": [s.as_dict() for s in self.stages],
+                "code_version": self.code_version, "config_hash": self.config_hash}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "Job":
+        spec = JobSpec(d["agent"], d["env"], d["protocol"], d["budget"], int(d["seed"]),
+                       tuple((k, v) for k, v in d["overrides"]))
+        stages = tuple(Stage(s["phase"], s["env"], int(s["steps"]), bool(s["rewarded"]))
+                       for s in d["stages"])
+        return cls(spec, d["agent_target"], d["protocol"], dict(d["config"]), stages,
+                   d["code_version"], d["config_hash"])
+
+
+def resolve(spec: JobSpec, agent_cls: type | None = None) -> Job:
+    """Resolve a spec: agent class, config, stages, code version and config hash."""
+    from ood_suite.evaluator import registry
+    target = registry.target_of(spec.agent)
+    if agent_cls is None:
+        agent_cls = registry.load(spec.agent)
+    protocol = canonical_protocol(spec.protocol)
+    if not isinstance(spec.seed, int) or spec.seed < 0:
+        raise ConfigError(f"seed {spec.seed!r}: expected an integer >= 0")
+    config = resolve_config(agent_cls, spec.budget, spec.overrides)
+    stages = tuple(plan(protocol, spec.env_id, config))
+    chash = digest({"config": hashed_config(config), "stages": [s.as_dict() for s in stages],
+                    "agent_target": target})
+    return Job(spec, target, protocol, config, stages, code_version(agent_cls), chash)

@@ -1,0 +1,305 @@
+"""The results store: one SQLite file (WAL), one row per job.
+
+The key is (agent, env, protocol, budget, seed, code version, config hash) — UNIQUE in
+the table. A row's status is ``running`` (started, or its driver died), ``done`` (with
+metrics) or ``failed`` (with the error text). Only the driver writes (a single writer,
+also with Ray); readers such as ``ood-eval results`` may read at any time (WAL).
+
+Opening never creates over or repairs an existing file: a file that is not a results
+database (not SQLite, damaged, empty, or from a newer schema) raises :class:`StoreError`
+with the path and the reason, and is left untouched.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import socket
+import sqlite3
+import time
+from typing import Any, Iterable, Mapping
+
+SCHEMA_VERSION = 1
+_MAGIC = b"SQLite format 3\x00"
+
+KEY_COLUMNS = ("agent", "env", "protocol", "budget", "seed", "code_version", "config_hash")
+
+_SCHEMA = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE jobs (
+    id            INTEGER PRIMARY KEY,
+    agent         TEXT    NOT NULL,
+    env           TEXT    NOT NULL,
+    protocol      TEXT    NOT NULL,
+    budget        TEXT    NOT NULL,
+    seed          INTEGER NOT NULL,
+    code_version  TEXT    NOT NULL,
+    config_hash   TEXT    NOT NULL,
+    status        TEXT    NOT NULL CHECK (status IN ('running', 'done', 'failed')),
+    error         TEXT,
+    return_mean   REAL,
+    return_std    REAL,
+    success_rate  REAL,
+    episodes      INTEGER,
+    env_steps     INTEGER,
+    updates       INTEGER,
+    wall_s        REAL,
+    metrics       TEXT,      -- JSON: evaluation metrics (per-episode returns, seeds, ...)
+    phases        TEXT,      -- JSON: per-phase summaries (steps, updates, timings)
+    config        TEXT,      -- JSON: the resolved job (config, stages, overrides)
+    versions      TEXT,      -- JSON: library versions of the worker that ran it
+    job_dir       TEXT,
+    host          TEXT,
+    attempts      INTEGER NOT NULL DEFAULT 0,
+    completions   INTEGER NOT NULL DEFAULT 0,
+    created_at    REAL    NOT NULL,
+    started_at    REAL,
+    finished_at   REAL,
+    UNIQUE (agent, env, protocol, budget, seed, code_version, config_hash)
+);
+CREATE INDEX jobs_status ON jobs (status);
+"""
+
+TABLE_COLUMNS = ("agent", "env", "protocol", "budget", "seed", "status", "return_mean",
+                 "success_rate", "episodes", "env_steps", "wall_s")
+
+
+class StoreError(RuntimeError):
+    """The results file cannot be used (the CLI prints it and exits with code 2)."""
+
+
+def _check_file(path: str) -> None:
+    if not os.path.exists(path):
+        return
+    if os.path.isdir(path):
+        raise StoreError(f"results path {path} is a directory, not a results database")
+    size = os.path.getsize(path)
+    if size == 0:
+        raise StoreError(f"results file {path} is empty (0 bytes): not a results database; "
+                         f"it was left untouched — remove it or choose another --results")
+    with open(path, "rb") as f:
+        head = f.read(len(_MAGIC))
+    if head != _MAGIC:
+        raise StoreError(f"results file {path} is not an SQLite database (corrupt or "
+                         f"another file); it was left untouched — restore it from a backup "
+                         f"or choose another --results")
+
+
+class ResultsStore:
+    def __init__(self, path: str, create: bool = True, readonly: bool = False):
+        self.path = path
+        _check_file(path)
+        exists = os.path.exists(path)
+        if not exists and not create:
+            raise StoreError(f"no results file at {path} (run ood-eval first, or pass "
+                             f"--results)")
+        if not exists:
+            self._create(path)
+        try:
+            self.db = sqlite3.connect(path, timeout=30.0, isolation_level=None)
+            self.db.row_factory = sqlite3.Row
+            self.db.execute("PRAGMA busy_timeout = 30000")
+            self._check(readonly)
+            if not readonly:
+                self.db.execute("PRAGMA journal_mode = WAL")
+                self.db.execute("PRAGMA synchronous = FULL")
+        except sqlite3.DatabaseError as e:
+            raise StoreError(f"results file {path} is damaged ({e}); it was left untouched "
+                             f"— restore it from a backup or choose another --results") from None
+
+    @staticmethod
+    def _create(path: str) -> None:
+        """Create the database beside its final name, then link it into place: a crash
+        never leaves a half-made file under ``path``."""
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        tmp = f"{path}.creating-{os.getpid()}"
+        db = sqlite3.connect(tmp, isolation_level=None)
+        try:
+            db.executescript("BEGIN;" + _SCHEMA +
+                             f"INSERT INTO meta VALUES ('schema_version', '{SCHEMA_VERSION}');"
+                             f"INSERT INTO meta VALUES ('created_at', '{time.time()}');"
+                             "COMMIT;")
+        finally:
+            db.close()
+        try:
+            os.link(tmp, path)       # fails if another process created it meanwhile
+        except FileExistsError:
+            pass
+        finally:
+            os.unlink(tmp)
+        _check_file(path)
+
+    def _check(self, readonly: bool) -> None:
+        ok = self.db.execute("PRAGMA quick_check").fetchone()[0]
+        if ok != "ok":
+            raise StoreError(f"results file {self.path} failed SQLite's integrity check "
+                             f"({ok}); it was left untouched — restore it from a backup")
+        tables = {r[0] for r in self.db.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'table'")}
+        if not {"meta", "jobs"} <= tables:
+            raise StoreError(f"{self.path} is an SQLite file but not an ood-eval results "
+                             f"database (tables: {', '.join(sorted(tables)) or 'none'})")
+        row = self.db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+        version = int(row[0]) if row else -1
+        if version > SCHEMA_VERSION:
+            raise StoreError(f"{self.path} has schema version {version}, newer than this "
+                             f"ood-eval's {SCHEMA_VERSION}: upgrade ood-suite")
+        if version < 1:
+            raise StoreError(f"{self.path} has no valid schema version")
+
+    def close(self) -> None:
+        self.db.close()
+
+    # -- writes (driver only) -----------------------------------------------------------
+    def _key_params(self, key: Iterable[Any]) -> tuple:
+        key = tuple(key)
+        if len(key) != len(KEY_COLUMNS):
+            raise ValueError(f"a job key has {len(KEY_COLUMNS)} fields, got {key!r}")
+        return key
+
+    def mark_running(self, key: Iterable[Any], config: Mapping[str, Any],
+                     job_dir: str | None = None) -> None:
+        k = self._key_params(key)
+        now = time.time()
+        self.db.execute(
+            f"""INSERT INTO jobs ({', '.join(KEY_COLUMNS)}, status, config, job_dir, host,
+                                  attempts, created_at, started_at)
+                VALUES ({', '.join('?' * len(KEY_COLUMNS))}, 'running', ?, ?, ?, 1, ?, ?)
+                ON CONFLICT ({', '.join(KEY_COLUMNS)}) DO UPDATE SET
+                    status = 'running', error = NULL, config = excluded.config,
+                    job_dir = excluded.job_dir, host = excluded.host,
+                    attempts = attempts + 1, started_at = excluded.started_at,
+                    finished_at = NULL""",
+            (*k, json.dumps(config, default=str), job_dir, socket.gethostname(), now, now))
+
+    def mark_done(self, key: Iterable[Any], result: Mapping[str, Any]) -> None:
+        k = self._key_params(key)
+        m = result.get("metrics", {}) or {}
+        phases = result.get("phases", []) or []
+        learn = [p for p in phases if p.get("phase") != "evaluate"]
+        cur = self.db.execute(
+            f"""UPDATE jobs SET status = 'done', error = NULL, return_mean = ?, return_std = ?,
+                    success_rate = ?, episodes = ?, env_steps = ?, updates = ?, wall_s = ?,
+                    metrics = ?, phases = ?, versions = ?, host = ?,
+                    job_dir = COALESCE(?, job_dir),
+                    completions = completions + 1, finished_at = ?
+                WHERE {' AND '.join(f'{c} = ?' for c in KEY_COLUMNS)}""",
+            (m.get("return_mean"), m.get("return_std"), m.get("success_rate"), m.get("episodes"),
+             sum(int(p.get("env_steps", 0)) for p in learn),
+             sum(int(p.get("updates", 0)) for p in learn),
+             (result.get("timings") or {}).get("wall_s"),
+             json.dumps(m, default=float), json.dumps(phases, default=float),
+             json.dumps(result.get("versions", {})), result.get("host") or socket.gethostname(),
+             result.get("job_dir"), time.time(), *k))
+        if cur.rowcount != 1:
+            raise StoreError(f"job {k} was never marked running in {self.path}")
+
+    def mark_failed(self, key: Iterable[Any], error: str) -> None:
+        k = self._key_params(key)
+        self.db.execute(
+            f"""UPDATE jobs SET status = 'failed', error = ?, finished_at = ?
+                WHERE {' AND '.join(f'{c} = ?' for c in KEY_COLUMNS)}""",
+            (error, time.time(), *k))
+
+    # -- reads ----------------------------------------------------------------------------
+    def get(self, key: Iterable[Any]) -> dict[str, Any] | None:
+        k = self._key_params(key)
+        row = self.db.execute(
+            f"SELECT * FROM jobs WHERE {' AND '.join(f'{c} = ?' for c in KEY_COLUMNS)}",
+            k).fetchone()
+        return _row(row) if row else None
+
+    def rows(self, **filters: Any) -> list[dict[str, Any]]:
+        """All rows, optionally filtered by column values (a list means any of them)."""
+        where, params = [], []
+        for col, val in filters.items():
+            if val is None or val == []:
+                continue
+            if col not in _ALL_COLUMNS:
+                raise ValueError(f"unknown column {col!r}")
+            vals = val if isinstance(val, (list, tuple)) else [val]
+            where.append(f"{col} IN ({', '.join('?' * len(vals))})")
+            params.extend(vals)
+        sql = "SELECT * FROM jobs" + (f" WHERE {' AND '.join(where)}" if where else "")
+        sql += " ORDER BY agent, env, protocol, budget, seed, id"
+        return [_row(r) for r in self.db.execute(sql, params)]
+
+    def schema_version(self) -> int:
+        return int(self.db.execute(
+            "SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0])
+
+
+_ALL_COLUMNS = {"id", *KEY_COLUMNS, "status", "error", "return_mean", "return_std",
+                "success_rate", "episodes", "env_steps", "updates", "wall_s", "metrics",
+                "phases", "config", "versions", "job_dir", "host", "attempts", "completions",
+                "created_at", "started_at", "finished_at"}
+_JSON_COLUMNS = ("metrics", "phases", "config", "versions")
+
+
+def _row(row: sqlite3.Row) -> dict[str, Any]:
+    d = dict(row)
+    for c in _JSON_COLUMNS:
+        if d.get(c):
+            d[c] = json.loads(d[c])
+    return d
+
+
+# -- presentation ---------------------------------------------------------------------
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}" if abs(v) < 1e4 else f"{v:.0f}"
+    return str(v)
+
+
+def format_table(rows: list[Mapping[str, Any]], columns: Iterable[str] = TABLE_COLUMNS) -> str:
+    """A plain-text table (failed rows get their error's first line under them)."""
+    cols = list(columns)
+    cells = [[_fmt(r.get(c)) for c in cols] for r in rows]
+    widths = [max([len(c)] + [len(row[i]) for row in cells]) for i, c in enumerate(cols)]
+    line = lambda vals: "  ".join(v.ljust(w) for v, w in zip(vals, widths)).rstrip()  # noqa
+    out = [line(cols), line(["-" * w for w in widths])]
+    for r, row in zip(rows, cells):
+        out.append(line(row))
+        if r.get("status") == "failed" and r.get("error"):
+            out.append(f"    error: {str(r['error']).strip().splitlines()[-1][:200]}")
+    return "\n".join(out)
+
+
+def aggregate(rows: list[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Mean and std over seeds of done rows, per (agent, env, protocol, budget)."""
+    import numpy as np
+    groups: dict[tuple, list] = {}
+    for r in rows:
+        if r.get("status") == "done":
+            groups.setdefault((r["agent"], r["env"], r["protocol"], r["budget"]), []).append(r)
+    out = []
+    for (agent, env, proto, bud), rs in sorted(groups.items()):
+        rets = [x["return_mean"] for x in rs if x["return_mean"] is not None]
+        succ = [x["success_rate"] for x in rs if x["success_rate"] is not None]
+        out.append({"agent": agent, "env": env, "protocol": proto, "budget": bud,
+                    "seeds": len(rs), "return_mean": float(np.mean(rets)) if rets else None,
+                    "return_std": float(np.std(rets)) if rets else None,
+                    "success_rate": float(np.mean(succ)) if succ else None})
+    return out
+
+
+EXPORT_COLUMNS = ("id", *KEY_COLUMNS, "status", "error", "return_mean", "return_std",
+                  "success_rate", "episodes", "env_steps", "updates", "wall_s", "attempts",
+                  "completions", "host", "started_at", "finished_at", "job_dir")
+
+
+def to_csv(rows: list[Mapping[str, Any]]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(EXPORT_COLUMNS + ("metrics",))
+    for r in rows:
+        w.writerow([r.get(c) for c in EXPORT_COLUMNS] +
+                   [json.dumps(r.get("metrics"), default=float)])
+    return buf.getvalue()
+
+
+def to_jsonl(rows: list[Mapping[str, Any]]) -> str:
+    return "".join(json.dumps(dict(r), default=float) + "\n" for r in rows)
