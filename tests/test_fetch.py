@@ -280,6 +280,17 @@ def test_same_seed_same_context_state_and_frames():
     a.close(), b.close()
 
 
+def test_rendering_does_not_change_the_physics():
+    a = make("OOD/FetchPush-UnseenObject-v0", obs_mode="both")
+    b = make("OOD/FetchPush-UnseenObject-v0", obs_mode="state")
+    a.reset(seed=3), b.reset(seed=3)
+    for act in np.random.default_rng(0).uniform(-1, 1, (30, 4)).astype(np.float32):
+        a.step(act), b.step(act)
+    np.testing.assert_array_equal(a.data.qpos, b.data.qpos)
+    np.testing.assert_array_equal(a.data.qvel, b.data.qvel)
+    a.close(), b.close()
+
+
 def test_unseen_view_turns_the_camera_by_the_context_azimuth():
     train, view = make("OOD/FetchPush-Train-v0"), make("OOD/FetchPush-UnseenView-v0")
     f0, i0 = train.reset(seed=5)
