@@ -8,7 +8,9 @@ one seeded ``np.random.Generator`` per env, the episode context, action checks a
 """
 from __future__ import annotations
 
+import atexit
 import copy
+import weakref
 from typing import Any
 
 import gymnasium as gym
@@ -16,6 +18,23 @@ import mujoco
 import numpy as np
 
 from ood_suite import catalog, shifts
+
+
+# Envs still open at interpreter exit are closed while EGL is alive: a renderer freed
+# later by the garbage collector (after dm_control's exit hook terminated the shared EGL
+# display) makes EGL raise noisy errors. atexit runs hooks last-in first-out, so the hook
+# is re-armed after each env's first render, i.e. after any GL library's own hook.
+_OPEN_ENVS: "weakref.WeakSet[OODEnv]" = weakref.WeakSet()
+
+
+def _close_open_envs() -> None:
+    for env in list(_OPEN_ENVS):
+        env.close()
+
+
+def _rearm_exit_hook() -> None:
+    atexit.unregister(_close_open_envs)
+    atexit.register(_close_open_envs)
 
 
 class OODEnv(gym.Env):
@@ -90,7 +109,11 @@ class OODEnv(gym.Env):
         self._apply_context(ctx)
         self._reset_sim(ctx)
         self.context = ctx
-        return self._observation(), {"context": copy.deepcopy(ctx), **self._reset_info()}
+        obs = self._observation()
+        if self not in _OPEN_ENVS:
+            _OPEN_ENVS.add(self)
+            _rearm_exit_hook()
+        return obs, {"context": copy.deepcopy(ctx), **self._reset_info()}
 
     def step(self, action):
         if not self.context:
@@ -99,6 +122,10 @@ class OODEnv(gym.Env):
         reward, terminated, truncated, info = self._step_sim(action)
         info["context"] = copy.deepcopy(self.context)
         return self._observation(), float(reward), terminated, truncated, info
+
+    def close(self) -> None:
+        _OPEN_ENVS.discard(self)
+        super().close()
 
     def render(self):
         if self.render_mode != "rgb_array":

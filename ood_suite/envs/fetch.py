@@ -65,15 +65,20 @@ model and physics (mocap gripper, 20 substeps of 2 ms: 25 Hz control); this laye
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 from dataclasses import dataclass
 from typing import Any
 
 import mujoco
 import numpy as np
-from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
-from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv
-from gymnasium_robotics.envs.fetch.slide import MujocoFetchSlideEnv
+# gymnasium_robotics prints a notice about its Adroit envs to stderr on import; it does
+# not concern Fetch, so keep it out of our users' logs.
+with contextlib.redirect_stderr(io.StringIO()):
+    from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
+    from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv
+    from gymnasium_robotics.envs.fetch.slide import MujocoFetchSlideEnv
 
 from ood_suite import shifts
 from ood_suite.envs.base import OODEnv
