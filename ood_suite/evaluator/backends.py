@@ -78,6 +78,7 @@ class InlineBackend:
 
     def __init__(self, opts: dict):
         self.opts = opts
+        self.on_progress: Callable | None = None
         self.todo: collections.deque = collections.deque()
         self.events: list = []
 
@@ -99,8 +100,6 @@ class InlineBackend:
     def _live(self, key: str, d: dict) -> None:
         if self.on_progress is not None:
             self.on_progress(key, d)
-
-    on_progress: Callable | None = None
 
     def shutdown(self, abort: bool = False) -> None:
         pass
@@ -278,9 +277,13 @@ class _Progress:
         self.bar = None
         if enabled:
             from tqdm import tqdm
+            try:
+                cols = os.get_terminal_size(sys.stderr.fileno()).columns
+            except OSError:
+                cols = 0
+            width = {"dynamic_ncols": True} if cols > 0 else {"ncols": 120}  # 0: a bare pty
             self.bar = tqdm(total=max(total, 1), unit="step", unit_scale=True,
-                            dynamic_ncols=True, file=sys.stderr, smoothing=0.1,
-                            desc="ood-eval")
+                            file=sys.stderr, smoothing=0.1, desc="ood-eval", **width)
             self._postfix()
 
     def _postfix(self) -> None:

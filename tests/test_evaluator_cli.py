@@ -1,0 +1,285 @@
+"""`ood-eval` end to end: grids, the results table and exports, crash safety, Ray, bad input."""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import ood_suite
+from ood_suite.evaluator import cli
+from ood_suite.evaluator.protocols import JobSpec, resolve
+from ood_suite.evaluator.runner import RunOptions, run_job
+from test_evaluator_helpers import ENV_A, ENV_B, cli_env, comparable, tiny, tiny_cli
+
+SCRIPT = Path(sys.executable).with_name("ood-eval")
+
+
+def ood_eval(*args: str, timeout: float = 240, script: bool = False, **kw
+             ) -> subprocess.CompletedProcess:
+    cmd = [str(SCRIPT)] if script else [sys.executable, "-m", "ood_suite.evaluator.cli"]
+    return subprocess.run(cmd + list(args), env=cli_env(), capture_output=True, text=True,
+                          timeout=timeout, **kw)
+
+
+def rows_of(path: Path) -> list[dict]:
+    db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    db.row_factory = sqlite3.Row
+    out = []
+    for r in db.execute("SELECT * FROM jobs ORDER BY env, seed, agent"):
+        d = dict(r)
+        for c in ("metrics", "phases", "config", "versions"):
+            d[c] = json.loads(d[c]) if d[c] else None
+        out.append(d)
+    db.close()
+    return out
+
+
+GRID = ["--agent", "random", "--env", ENV_A, ENV_B, "--budget", "smoke", "--seeds", "0", "1",
+        *tiny_cli()]
+
+
+@pytest.fixture(scope="module")
+def local_grid(tmp_path_factory):
+    d = tmp_path_factory.mktemp("local")
+    res = d / "results.sqlite"
+    p = ood_eval(*GRID, "--workers", "2", "--results", str(res), script=True)
+    assert p.returncode == 0, p.stderr
+    return d, res, p
+
+
+# -- requirement 1: a 2-env x 2-seed grid through pretrain -> adapt -> evaluate ---------------
+def test_grid_runs_pretrain_adapt_evaluate_and_is_stored(local_grid):
+    d, res, p = local_grid
+    rows = rows_of(res)
+    assert [(r["env"], r["seed"], r["status"]) for r in rows] == \
+        [(e, s, "done") for e in (ENV_A, ENV_B) for s in (0, 1)]
+    for r in rows:
+        assert [ph["phase"] for ph in r["phases"]] == ["pretrain", "adapt_a", "evaluate"]
+        assert r["phases"][0]["env"] == ENV_A and r["phases"][2]["env"] == r["env"]
+        assert r["metrics"]["eval_seeds"] == ood_suite.eval_seeds(r["env"], 2)
+        assert r["episodes"] == 2 and r["return_mean"] == r["metrics"]["return_mean"]
+        assert (r["protocol"], r["budget"], r["completions"]) == ("zeroshot-a", "smoke", 1)
+        assert r["versions"]["mujoco"] == "3.11.0" and r["code_version"].startswith("ood_suite")
+        job_dir = Path(r["job_dir"])
+        assert (job_dir / "metrics.jsonl").stat().st_size > 0
+        assert list((job_dir / "tb").glob("events.out.tfevents.*"))
+    assert "4 done" in p.stderr
+    # zero-shot: both targets of a seed share pretraining and adaptation (stage cache)
+    by = {(r["env"], r["seed"]): r for r in rows}
+    for s in (0, 1):
+        a, b = by[(ENV_A, s)], by[(ENV_B, s)]
+        assert comparable(a)["phases"][:2] == comparable(b)["phases"][:2]
+        assert a["phases"][0]["cached"] + b["phases"][0]["cached"] == 1
+    assert by[(ENV_A, 0)]["phases"][0] != by[(ENV_A, 1)]["phases"][0]
+
+
+def test_results_prints_the_table_and_exports(local_grid, tmp_path):
+    d, res, _ = local_grid
+    p = ood_eval("results", "--results", str(res))
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.strip().splitlines()
+    assert lines[0].split()[:6] == ["agent", "env", "protocol", "budget", "seed", "status"]
+    body = [x for x in lines[2:] if x.startswith("random")]
+    assert len(body) == 4 and all(" done " in x for x in body)
+    assert sum(ENV_B in x for x in body) == 2
+    out_csv, out_jsonl = tmp_path / "r.csv", tmp_path / "r.jsonl"
+    p = ood_eval("results", "--results", str(res), "--csv", str(out_csv), "--jsonl",
+                 str(out_jsonl))
+    assert p.returncode == 0, p.stderr
+    table = list(csv.DictReader(io.StringIO(out_csv.read_text())))
+    assert len(table) == 4 and {r["status"] for r in table} == {"done"}
+    recs = [json.loads(x) for x in out_jsonl.read_text().splitlines()]
+    assert sorted(r["metrics"]["return_mean"] for r in recs) == \
+        sorted(float(r["return_mean"]) for r in table)
+    agg = ood_eval("results", "--results", str(res), "--aggregate")
+    assert agg.returncode == 0 and len([x for x in agg.stdout.splitlines()
+                                        if x.startswith("random")]) == 2
+
+
+def test_rerunning_a_grid_skips_done_jobs(local_grid):
+    d, res, _ = local_grid
+    before = rows_of(res)
+    p = ood_eval(*GRID, "--results", str(res), "--no-progress")
+    assert p.returncode == 0, p.stderr
+    assert "0 done, 4 already done" in p.stderr
+    assert rows_of(res) == before
+
+
+# -- requirement 3: Ray gives the same results ------------------------------------------------
+def test_ray_backend_gives_the_same_results_as_local(local_grid, tmp_path):
+    pytest.importorskip("ray")
+    _, res_local, _ = local_grid
+    res = tmp_path / "ray.sqlite"
+    p = ood_eval(*GRID, "--backend", "ray", "--workers", "2", "--results", str(res),
+                 "--no-tensorboard", timeout=400)
+    assert p.returncode == 0, p.stderr
+    local, ray_rows = rows_of(res_local), rows_of(res)
+    assert len(ray_rows) == 4 and {r["status"] for r in ray_rows} == {"done"}
+    key = lambda r: tuple(r[c] for c in ("agent", "env", "protocol", "budget", "seed",  # noqa
+                                         "code_version", "config_hash"))
+    assert [key(r) for r in ray_rows] == [key(r) for r in local]
+    assert [comparable(r) for r in ray_rows] == [comparable(r) for r in local]
+
+
+# -- requirement 2: crash safety ----------------------------------------------------------------
+def test_sigkill_mid_grid_then_rerun_finishes_every_job_exactly_once(tmp_path):
+    res = tmp_path / "results.sqlite"
+    slow = {"pretrain_steps": 400, "adapt_steps": 200, "update_cost_s": 0.01}
+    args = ["--agent", "random", "--env", ENV_A, "--seeds", "0", "1", "2", "--workers", "1",
+            "--results", str(res), "--no-tensorboard", *tiny_cli(**slow)]
+    cmd = [sys.executable, "-m", "ood_suite.evaluator.cli", *args]
+    proc = subprocess.Popen(cmd, env=cli_env(), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    victim = None
+    deadline = time.monotonic() + 180
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+            if not res.exists():
+                continue
+            try:
+                rows = rows_of(res)
+            except sqlite3.Error:
+                continue
+            running = [r for r in rows if r["status"] == "running"]
+            if any(r["status"] == "done" for r in rows) and running:
+                ck = Path(running[0]["job_dir"], "ckpt")
+                if ck.is_dir() and any(n.name.endswith("-0") for n in ck.iterdir()):
+                    victim = running[0]
+                    break
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the whole evaluator: driver and its workers
+        proc.wait(timeout=30)
+    assert victim is not None, "the grid finished before it could be killed: " + \
+        proc.stderr.read().decode()[-2000:]
+    done_before = {r["seed"]: r for r in rows_of(res) if r["status"] == "done"}
+    assert 0 < len(done_before) < 3
+
+    p = ood_eval(*args, "--no-progress")
+    assert p.returncode == 0, p.stderr
+    after = {r["seed"]: r for r in rows_of(res)}
+    assert sorted(after) == [0, 1, 2]
+    assert all(r["status"] == "done" and r["completions"] == 1 for r in after.values())
+    for seed, r in done_before.items():           # finished jobs untouched
+        assert after[seed] == r
+    killed = after[victim["seed"]]
+    assert killed["attempts"] == 2 and "resuming from ckpt-" in p.stderr
+    assert any(ph.get("resumed_at") for ph in killed["phases"])
+    # and its result is the one of an uninterrupted run
+    job = resolve(JobSpec("random", ENV_A, "zeroshot-a", "smoke", victim["seed"],
+                          tiny(**slow)))
+    assert job.config_hash == killed["config_hash"]
+    ref = run_job(job, RunOptions(runs_dir=str(tmp_path / "ref"), tensorboard=False,
+                                  stage_cache=False))
+    assert comparable(killed) == comparable(ref)
+
+
+def test_corrupt_results_file_is_a_clear_error(tmp_path, capsys):
+    bad = tmp_path / "results.sqlite"
+    bad.write_bytes(b"\x00garbage" * 512)
+    for argv in (["results", "--results", str(bad)],
+                 ["--agent", "random", "--env", ENV_A, "--results", str(bad)]):
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("ood-eval: error: ") and str(bad) in err[0]
+    assert bad.read_bytes() == b"\x00garbage" * 512
+
+
+# -- requirement 4: bad input and failing jobs ---------------------------------------------------
+@pytest.mark.parametrize("argv,needle", [
+    (["--agent", "nosuch", "--env", ENV_A], "available: "),
+    (["--agent", "os.path:join", "--env", ENV_A], "not a subclass"),
+    (["--agent", "random", "--env", "OOD/CheetahRun-UnseenFrcition-v0"], "did you mean"),
+    (["--agent", "random", "--env", "Nope-v9"], "unknown env"),
+    (["--agent", "random", "--env", ENV_A, "--budget", "huge"], "unknown budget"),
+    (["--agent", "random", "--env", ENV_A, "--frobnicate"], "unrecognized arguments"),
+    (["--agent", "random", "--env", ENV_A, "--set", "bach_size=4"], "unknown setting"),
+    (["--agent", "random", "--env", ENV_A, "--set", "batch_size=-1"], "batch_size"),
+    (["--agent", "random", "--env", ENV_A, "--set", "nonsense"], "KEY=VALUE"),
+    (["--agent", "random", "--env", ENV_A, "--protocol", "halfshot"], "unknown protocol"),
+    (["--agent", "random", "--env", ENV_A, "--seeds", "x"], "invalid int"),
+    (["--agent", "random", "--env", ENV_A, "--seeds", "-1"], "seeds"),
+    (["--agent", "random", "--env", ENV_A, "--backend", "slurm"], "invalid choice"),
+    (["--agent", "random"], "no env"),
+    (["--agent", "random", "--suite", "nosuch"], "unknown suite"),
+    (["results", "--results", "/nonexistent/r.sqlite"], "no results file"),
+])
+def test_bad_input_is_one_line_and_exit_code_2(argv, needle, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(argv) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ood-eval: error: "), captured.err
+    assert needle in err[0]
+    assert not (tmp_path / "runs").exists()     # nothing was created
+    if argv[:2] == ["--agent", "nosuch"]:
+        assert "random" in err[0]
+
+
+def test_console_script_exit_code_and_agents_listing():
+    p = ood_eval("--agent", "nosuch", "--env", ENV_A, script=True)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+    p = ood_eval("agents", script=True)
+    assert p.returncode == 0
+    assert any(line.split()[:2] == ["random", "agents.random_agent:RandomAgent"]
+               for line in p.stdout.splitlines())
+
+
+def test_failing_jobs_are_stored_and_the_grid_goes_on(tmp_path):
+    res = tmp_path / "results.sqlite"
+    p = ood_eval("--agent", "test_evaluator_helpers:FailingAgent",
+                 "test_evaluator_helpers:CrashingAgent", "random", "--env", ENV_A,
+                 "--seeds", "0", "--results", str(res), "--no-tensorboard", *tiny_cli())
+    assert p.returncode == 1, p.stderr
+    rows = {r["agent"].split(":")[-1]: r for r in rows_of(res)}
+    assert rows["random"]["status"] == "done"
+    assert rows["FailingAgent"]["status"] == "failed"
+    assert "ValueError: boom: deliberate failure" in rows["FailingAgent"]["error"]
+    assert rows["CrashingAgent"]["status"] == "failed"
+    assert "SIGSEGV" in rows["CrashingAgent"]["error"]
+    assert p.stderr.count("job failed") == 2 and "1 done" in p.stderr and "2 failed" in p.stderr
+    shown = ood_eval("results", "--results", str(res)).stdout
+    assert "error: ValueError: boom" in shown
+
+
+# -- the progress bar ----------------------------------------------------------------------------
+@pytest.mark.parametrize("flag", [[], ["--no-progress"]])
+def test_progress_bar_only_on_a_terminal(tmp_path, flag):
+    import fcntl
+    import pty
+    import struct
+    import termios
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+    try:
+        p = subprocess.run([sys.executable, "-m", "ood_suite.evaluator.cli", "--agent", "random",
+                            "--env", ENV_A, "--results", str(tmp_path / "r.sqlite"),
+                            "--no-tensorboard", *flag, *tiny_cli(update_cost_s=0.002)],
+                           env=cli_env(), stdout=subprocess.DEVNULL, stderr=slave, timeout=120)
+        os.close(slave)
+        out = b""
+        while True:
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:
+                break
+            if not chunk:
+                break
+            out += chunk
+    finally:
+        os.close(master)
+    assert p.returncode == 0
+    text = out.decode(errors="replace")
+    if flag:
+        assert "step/s" not in text and "upd/s" not in text
+    else:
+        assert "ood-eval" in text and "upd/s" in text and "return" in text and "jobs 1/1" in text
