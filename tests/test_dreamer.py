@@ -400,3 +400,39 @@ def test_same_seed_same_agent():
     a.begin_phase(SCRATCH)
     b.begin_phase(SCRATCH)
     assert a.train(batch) == b.train(batch)
+
+
+# --- the evaluator, end to end ------------------------------------------------------------
+SMOKE_ENV = "OOD/CheetahRun-Train-v0"
+SMOKE_SET = ["pretrain_steps=40", "adapt_steps=30", "scratch_steps=40", "eval_episodes=1",
+             "episode_steps=20", "prefill=10", "train_ratio=8", "checkpoint_every=20",
+             "log_every=20"]
+
+
+@pytest.mark.parametrize("agent,protocol", [
+    ("dreamerv3", "zeroshot-a"), ("dreamerv3-rnd", "zeroshot-b"),
+    ("dreamerv3-icm", "fewshot-a"), ("dreamerv3-p2e", "fewshot-b"), ("oracle", "oracle"),
+])
+def test_every_agent_completes_a_smoke_job_in_ood_eval(agent, protocol, tmp_path, capsys):
+    """`ood-eval run` (in this process) through pretrain -> adapt -> evaluate (or scratch)."""
+    import json
+    import sqlite3
+
+    from ood_suite.evaluator import cli
+    res = tmp_path / "results.sqlite"
+    rc = cli.main(["run", "--agent", agent, "--env", SMOKE_ENV, "--protocol", protocol,
+                   "--budget", "smoke", "--workers", "0", "--no-progress", "--no-tensorboard",
+                   "--results", str(res), "--set", *SMOKE_SET])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    db = sqlite3.connect(str(res))
+    status, phases = db.execute("SELECT status, phases FROM jobs").fetchone()
+    db.close()
+    assert status == "done"
+    phases = json.loads(phases)
+    learning = [p for p in phases if p["phase"] != "evaluate"]
+    expect = ["scratch"] if protocol == "oracle" else ["pretrain", protocol.replace(
+        "zeroshot-", "adapt_").replace("fewshot-", "adapt_")]
+    assert [p["phase"] for p in learning] == expect
+    assert all(p["updates"] > 0 for p in learning)
+    assert all(np.isfinite(v) for p in learning for v in p["train_mean"].values())

@@ -387,15 +387,18 @@ class Oracle(DreamerV3):
 
 
 class DreamerV3RND(DreamerAgent):
+    """DreamerV3 + RND: reward-free pretraining on random network distillation of pixels."""
     name = "dreamerv3-rnd"
     default_streams = ("rnd",)
 
 
 class DreamerV3ICM(DreamerAgent):
+    """DreamerV3 + ICM: pretraining on the forward-model error in the latent features."""
     name = "dreamerv3-icm"
     default_streams = ("icm",)
 
 
 class DreamerV3P2E(DreamerAgent):
+    """DreamerV3 + Plan2Explore: pretraining on the disagreement of a latent ensemble."""
     name = "dreamerv3-p2e"
     default_streams = ("p2e",)

@@ -10,7 +10,8 @@ Adam, which is what we run.
 
 Presets (model size and batch):
 
-- ``tiny``  — CI: a few ten thousand parameters, batch 2 × 8; checks wiring, not learning.
+- ``tiny``  — CI: ~56k world-model parameters, batch 4 × 16 (the smoke budget's);
+  checks wiring, not learning.
 - ``small`` — this 2-core CPU: chosen so a cpu-budget run learns in hours (measured in
   bench/README.md, "DreamerV3 backbone (issue 4)").
 - ``paper`` — DreamerV3's DMC-vision model (deter 512, hidden 512, CNN depth 32, 2 × 512
@@ -75,7 +76,7 @@ DEFAULTS: dict[str, Any] = {
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {
         "depth": 4, "deter": 16, "hidden": 16, "stoch": 4, "classes": 4,
-        "units": 16, "layers": 1, "batch_size": 2, "seq_len": 8, "train_ratio": 32,
+        "units": 16, "layers": 1, "batch_size": 4, "seq_len": 16, "train_ratio": 8,
         "rnd_depth": 4, "rnd_dim": 8, "icm_dim": 8, "p2e_members": 3, "p2e_units": 16,
         "p2e_layers": 1, "imag_starts": None,
     },
