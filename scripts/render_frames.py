@@ -54,7 +54,7 @@ def main() -> None:
         axes[r, 0].text(-0.08, 0.5, task, transform=axes[r, 0].transAxes, rotation=90,
                         va="center", ha="right", fontsize=7)
     fig.suptitle(f"OOD suite frames ({args.size}x{args.size}, seed {args.seed})", fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.985))
     fig.savefig(args.out, dpi=110)
     print(f"wrote {args.out}")
 
