@@ -83,3 +83,12 @@ class BadShape(StatelessRandom):
 
     def policy(self, obs, is_first, state, mode):
         return np.zeros((len(is_first), 99), np.float32), state
+
+
+class ForgetfulRandom(RandomAgent):
+    """Checkpoints its counters but not its generator: resumed jobs drift."""
+
+    def load(self, path):
+        state = self.rng.bit_generator.state
+        super().load(path)
+        self.rng.bit_generator.state = state

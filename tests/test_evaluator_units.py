@@ -300,6 +300,14 @@ def test_non_suite_env_ids_work(tmp_path):
     assert res["phases"][0]["env"] == "Pendulum-v1" and res["metrics"]["return_mean"] < 0
 
 
+def test_check_agent_passes_the_random_agent_and_catches_a_leaky_save(tmp_path):
+    from ood_suite.evaluator.testing import check_agent
+    res = check_agent("random", tmp_path / "ok", obs_mode="state")
+    assert res["metrics"]["episodes"] == 2
+    with pytest.raises(AssertionError, match="save/load misses some state"):
+        check_agent("test_evaluator_helpers:ForgetfulRandom", tmp_path / "bad", obs_mode="state")
+
+
 def test_agent_contract_is_checked(tmp_path):
     from test_evaluator_helpers import BadShape
     with pytest.raises(ValueError, match="shape"):

@@ -52,8 +52,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--backend", choices=("local", "ray"), default="local")
     r.add_argument("--ray-address", default=None,
                    help="Ray cluster address (default: start a local instance)")
-    r.add_argument("--workers", type=int, default=1,
-                   help="concurrent jobs (local: processes; 0 = in this process)")
+    r.add_argument("--workers", type=int, default=None,
+                   help="concurrent jobs (local: processes, default 1, 0 = in this process; "
+                        "ray: default all the cluster's CPUs)")
     r.add_argument("--results", default=DEFAULT_RESULTS,
                    help=f"results database (default {DEFAULT_RESULTS})")
     r.add_argument("--runs-dir", default=None,
@@ -184,7 +185,7 @@ def build_grid(a: argparse.Namespace) -> list:
     from ood_suite.evaluator import budgets, protocols, registry, suites
     if a.budget not in budgets.BUDGETS:
         raise UsageError(f"unknown budget {a.budget!r}; available: {', '.join(budgets.BUDGETS)}")
-    if a.workers < 0:
+    if a.workers is not None and a.workers < 0:
         raise UsageError(f"--workers {a.workers}: must be >= 0")
     classes = {}
     for name in a.agent:
@@ -239,7 +240,8 @@ def cmd_run(a: argparse.Namespace) -> int:
         opts = {"runs_dir": runs_dir, "resume": not a.no_resume,
                 "tensorboard": not a.no_tensorboard, "stage_cache": not a.no_stage_cache}
         try:
-            backend = backends.make_backend(a.backend, a.workers, a.ray_address, opts)
+            workers = a.workers if a.workers is not None else (1 if a.backend == "local" else 0)
+            backend = backends.make_backend(a.backend, workers, a.ray_address, opts)
         except backends.BackendError as e:
             raise UsageError(str(e)) from None
         progress = (not a.no_progress) and sys.stderr.isatty()

@@ -105,10 +105,11 @@ def make_vector_env(env_id: str, num_envs: int, config: Mapping[str, Any]):
     from gymnasium.vector import AutoresetMode
     fn = functools.partial(_make_env, env_id, env_kwargs_for(env_id, config),
                            config.get("episode_steps"))
+    # copy=False: the runner copies what it keeps (one copy per step, not two)
     if num_envs == 1:
-        return gym.vector.SyncVectorEnv([fn], autoreset_mode=AutoresetMode.DISABLED)
+        return gym.vector.SyncVectorEnv([fn], copy=False, autoreset_mode=AutoresetMode.DISABLED)
     return gym.vector.AsyncVectorEnv([fn] * num_envs, context="spawn", shared_memory=True,
-                                     autoreset_mode=AutoresetMode.DISABLED)
+                                     copy=False, autoreset_mode=AutoresetMode.DISABLED)
 
 
 def episode_length_hint(env_id: str, config: Mapping[str, Any]) -> int:
