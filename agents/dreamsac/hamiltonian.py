@@ -186,10 +186,13 @@ class SeparableHamiltonian(nn.Module):
 
     V is the invariant network on q alone. T is a learned positive quadratic form, the
     same for every slot (slots are interchangeable):
-        T(p) = ½ Σ_i ( m |v^i|² + σ^iᵀ A σ^i ),   A = diag(softplus(c)) + UᵀU,  m = softplus(c_v).
-    |v|² is rotation-invariant, and the scalar block does not mix with v, so T is
-    invariant. Its gradient is analytic (``kinetic_grad``), so a leapfrog step with the
-    ∂V/∂q cache costs one backward pass. At initialisation A = I and m = 1 (unit masses).
+        T(p) = ½ Σ_i ( m |v^i|² + σ^iᵀ A σ^i ),   A = L Lᵀ,  m = softplus(c_v),
+    where L is lower triangular with diagonal softplus(c), so A is positive definite.
+    The Cholesky factor, unlike A = diag + UᵀU with U = 0, has a nonzero gradient for
+    the couplings at initialisation. |v|² is rotation-invariant, and the scalar block does
+    not mix with v, so T is invariant. Its gradient is analytic (``kinetic_grad``), so a
+    leapfrog step with the ∂V/∂q cache costs one backward pass. At initialisation A = I
+    and m = 1 (unit masses).
     Limitation: constant masses. A configuration-dependent mass matrix, like the
     acrobot's, is not separable and can only be approximated.
     """
@@ -201,11 +204,12 @@ class SeparableHamiltonian(nn.Module):
         n_scalar = slot_dim - spatial_dim
         unit = math.log(math.e - 1.0)                      # softplus(unit) = 1
         self.c = nn.Parameter(torch.full((n_scalar,), unit))
-        self.U = nn.Parameter(torch.zeros(n_scalar, n_scalar))
+        self.L_off = nn.Parameter(torch.zeros(n_scalar, n_scalar))   # strictly lower part used
         self.c_v = nn.Parameter(torch.tensor(unit))
 
     def inverse_mass(self) -> Tensor:
-        return torch.diag(nn.functional.softplus(self.c)) + self.U.T @ self.U
+        L = torch.tril(self.L_off, -1) + torch.diag(nn.functional.softplus(self.c))
+        return L @ L.T
 
     def kinetic_grad(self, p: Tensor) -> Tensor:
         with _no_autocast(p):
