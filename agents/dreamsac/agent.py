@@ -1,0 +1,159 @@
+"""The DreamSAC agent (``ood-eval --agent dreamsac``): a plug on the DreamerV3 backbone.
+
+Shared with the backbone (:class:`agents.dreamer.agent.DreamerAgent`, unchanged): the
+world-model container and its loss (reconstruction, continue, reward head; KL balancing
+with β_dyn 0.5, β_rep 0.1 and free bits), the phase logic and parameter freezing, the
+behaviour learner (imagination, λ-returns, per-stream critics and return normalisers),
+the reward-stream plugs (RND, ICM, Plan2Explore), acting, checkpoints.
+Swapped in: the encoder (ResNet trunk), the dynamics (SAVi posterior + Hamiltonian prior),
+the decoder, the extra loss γ·L_vr, the actor and critic (tanh-Gaussian, ELU MLPs), the
+annealed symmetry stream, the action-smoothness penalty, and the config.
+
+Phases (the backbone's freezing, over these parameter groups):
+- ``pretrain`` — reward-free; world model on L_pred + β_dyn L_dyn + β_rep L_rep + γ L_vr;
+  actor and critic on r_int of Eq. 17 (``exploration`` switch).
+- ``adapt_a`` (Opt A) — encoder q_phi and dynamics p_phi frozen (H_phi, g_phi, h_t's GRU,
+  decoder, continue head); the reward head learns from the frozen features (pretraining
+  has no reward); actor and critics re-initialised and trained on the extrinsic reward.
+- ``adapt_b`` (Opt B) — q_phi frozen (trunk, slot init/predictor, slot attention,
+  posterior MLP); the dynamics group (H_phi with g_phi, the GRU, decoder, continue head)
+  fine-tuned at ``lr_dynamics_finetune`` = 1e-5; L_vr is skipped (it trains only q_phi);
+  actor re-initialised and trained.
+- ``scratch`` / ``evaluate`` — as the backbone's.
+
+Action smoothness (Eq. 6 of the main paper is not available; the form used):
+L_actor += λ_s · (1 / ((H−1)·N)) Σ_{t=1}^{H−1} Σ_n ‖a_t^n − a_{t−1}^n‖², over the imagined
+actions a_0 … a_{H−1} that drive the H imagined transitions, λ_s = 0.01.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+
+from agents.dreamer.agent import DreamerAgent, _image_shape
+from agents.dreamer.streams import Imagined, RewardStream
+from agents.dreamer.world_model import WorldModel
+from ood_suite.evaluator.agent import EXPLORE, PRETRAIN, Agent
+
+from .behavior import DreamSACBehavior
+from .config import BUDGETS, EXPLORATION, resolve_config
+from .exploration import AnnealedSymmetry, anneal_weight, scaled_t_anneal
+from .world_model import SlotDecoder, SlotHamiltonianDynamics, ViewpointLoss, make_trunk
+
+__all__ = ["DreamSAC", "smoothness_penalty"]
+
+
+def smoothness_penalty(actions: torch.Tensor, lambda_s: float) -> torch.Tensor:
+    """λ_s · mean over t ≥ 1 and rows of ‖a_t − a_{t−1}‖², ``actions: [T, N, A]``."""
+    if actions.shape[0] < 2:
+        return actions.new_zeros(())
+    diff = actions[1:] - actions[:-1]
+    return lambda_s * (diff * diff).sum(-1).mean()
+
+
+class DreamSAC(DreamerAgent):
+    name = "dreamsac"
+    version = "1"
+
+    @classmethod
+    def default_config(cls, budget: str) -> dict[str, Any]:
+        if budget not in BUDGETS:
+            raise ValueError(f"unknown budget {budget!r}; expected one of {sorted(BUDGETS)}")
+        return resolve_config(None, budget)
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.spaces.Box,
+                 config: Mapping[str, Any] | None = None, seed: int = 0):
+        # the backbone's constructor, with DreamSAC's config and behaviour learner
+        cfg = resolve_config(config)
+        Agent.__init__(self, observation_space, action_space, cfg, seed)
+        self.cfg = cfg
+        if cfg["threads"]:
+            torch.set_num_threads(int(cfg["threads"]))
+        dev = cfg["device"]
+        if dev == "auto":
+            dev = "cuda" if torch.cuda.is_available() else "cpu"
+        self.device = torch.device(dev)
+        self.image_shape = _image_shape(observation_space)
+        if not isinstance(action_space, gym.spaces.Box):
+            raise ValueError("DreamSAC supports continuous (Box) actions only")
+        self.action_dim = int(np.prod(action_space.shape))
+        self.updates = 0
+        self.env_steps = 0                   # reward-free env steps seen (t of Eq. 18)
+        self.t_anneal = cfg["t_anneal"]
+        self._behavior_phase: str | None = None
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(int(seed))
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(seed))
+            self.wm = self.build_world_model().to(self.device)
+            names = cfg["streams"] if cfg["streams"] is not None else EXPLORATION[cfg["exploration"]]
+            self.streams = nn.ModuleList([self.build_stream(n) for n in names]).to(self.device)
+            self.behavior = DreamSACBehavior(self.wm.dynamics.feat_dim, self.action_dim,
+                                             ["extr"] + [s.name for s in self.streams],
+                                             cfg).to(self.device)
+        self.wm_opt = self._make_wm_opt()
+        self._share_generator()
+
+    # -- construction --------------------------------------------------------------------
+    def build_world_model(self) -> WorldModel:
+        cfg = self.cfg
+        h, _, c = self.image_shape
+        trunk = make_trunk(cfg, h, c)
+        dyn = SlotHamiltonianDynamics(trunk.locations, trunk.loc_dim, self.action_dim, cfg)
+        dec = SlotDecoder(dyn.feat_dim, cfg["depth"], h, c)
+        return WorldModel(self.image_shape, self.action_dim, cfg, encoder=trunk, dynamics=dyn,
+                          decoder=dec, extra_losses=[ViewpointLoss(h, cfg)])
+
+    def build_stream(self, name: str) -> RewardStream:
+        if name == "intr":
+            rnd = None if self.cfg["exploration"] == "symmetry_only" else super().build_stream("rnd")
+            return AnnealedSymmetry(rnd)
+        return super().build_stream(name)
+
+    # -- phases and annealing ------------------------------------------------------------
+    def begin_phase(self, phase: str, **info: Any) -> None:
+        if phase == PRETRAIN and self.cfg["t_anneal"] is None:
+            self.t_anneal = scaled_t_anneal(info.get("env_id"), info.get("total_steps"),
+                                            self.cfg["t_anneal_reference"])
+        super().begin_phase(phase, **info)
+
+    def anneal_weight(self) -> float:
+        if self.cfg["exploration"] == "symmetry_only":
+            return 1.0
+        if self.t_anneal is None:     # no task known: Acrobot's Table 6 value, unscaled
+            return anneal_weight(self.env_steps, 200_000)
+        return anneal_weight(self.env_steps, self.t_anneal)
+
+    def policy(self, obs: Any, is_first: np.ndarray, state: Any, mode: str):
+        if self.phase == PRETRAIN and mode == EXPLORE:
+            self.env_steps += int(np.asarray(is_first).size)
+        return super().policy(obs, is_first, state, mode)
+
+    def train(self, batch: Mapping[str, np.ndarray]) -> dict[str, float]:
+        w = self.anneal_weight()
+        for s in self.streams:
+            if isinstance(s, AnnealedSymmetry):
+                s.w = 1.0 if s.rnd is None else w
+        return super().train(batch)
+
+    def actor_regularizer(self, traj: Imagined) -> torch.Tensor | None:
+        lam = float(self.cfg["lambda_s"])
+        if lam == 0.0:
+            return None
+        return smoothness_penalty(traj.action[:-1], lam)
+
+    # -- checkpoints -----------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        out = super().state_dict()
+        out["dreamsac"] = {"env_steps": self.env_steps, "t_anneal": self.t_anneal}
+        return out
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        super().load_state_dict(state)
+        extra = state.get("dreamsac", {})
+        self.env_steps = int(extra.get("env_steps", 0))
+        self.t_anneal = extra.get("t_anneal", self.t_anneal)

@@ -1,0 +1,97 @@
+"""DreamSAC's actor and critic (§7.2.4) on the backbone's behaviour learner.
+
+Both are MLPs of ``ac_layers`` × ``ac_units`` (paper: 4 × 256) with ELU. The actor is a
+tanh-Gaussian: a = tanh(u), u ~ N(μ, σ), σ in [min_std, max_std]; its mode is tanh(μ).
+Its entropy is H[N(μ, σ)] + Σ log(1 − tanh²(u)) at the last drawn sample (a one-sample
+estimate of the change of variables; at μ before any sample). The critic is the
+backbone's two-hot value head with a slow EMA copy. Everything else (λ-returns, return
+normalisation per stream, the backprop estimator) is the backbone's
+:class:`agents.dreamer.behavior.Behavior`.
+"""
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+import torch.nn as nn
+
+from agents.dreamer.behavior import Behavior, Critic
+from agents.dreamer.nets import adam
+
+__all__ = ["elu_mlp", "TanhNormal", "TanhActor", "EluCritic", "DreamSACBehavior"]
+
+
+def elu_mlp(inp: int, out: int, units: int, layers: int, outscale: float = 1.0) -> nn.Sequential:
+    mods: list[nn.Module] = []
+    d = inp
+    for _ in range(layers):
+        mods += [nn.Linear(d, units), nn.ELU()]
+        d = units
+    head = nn.Linear(d, out)
+    if outscale == 0.0:
+        nn.init.zeros_(head.weight)
+    else:
+        head.weight.data.mul_(outscale)
+    nn.init.zeros_(head.bias)
+    mods.append(head)
+    return nn.Sequential(*mods)
+
+
+class TanhNormal:
+    def __init__(self, mean: torch.Tensor, std: torch.Tensor):
+        self.loc, self.std = mean, std
+        self._u = None
+
+    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        eps = torch.randn(self.loc.shape, generator=generator, dtype=self.loc.dtype,
+                          device=self.loc.device)
+        self._u = self.loc + self.std * eps
+        return torch.tanh(self._u)
+
+    def mode(self) -> torch.Tensor:
+        return torch.tanh(self.loc)
+
+    def entropy(self) -> torch.Tensor:
+        u = self.loc if self._u is None else self._u
+        base = (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(self.std)).sum(-1)
+        return base + torch.log(1.0 - torch.tanh(u) ** 2 + 1e-6).sum(-1)
+
+
+class TanhActor(nn.Module):
+    def __init__(self, feat_dim: int, action_dim: int, units: int, layers: int,
+                 min_std: float = 0.1, max_std: float = 1.0):
+        super().__init__()
+        self.net = elu_mlp(feat_dim, 2 * action_dim, units, layers)
+        self.min_std, self.max_std = min_std, max_std
+
+    def forward(self, feat: torch.Tensor) -> TanhNormal:
+        mean, raw = self.net(feat).chunk(2, -1)
+        std = (self.max_std - self.min_std) * torch.sigmoid(raw + 2.0) + self.min_std
+        return TanhNormal(mean, std)
+
+
+class EluCritic(Critic):
+    def __init__(self, feat_dim: int, units: int, layers: int, bins: int):
+        nn.Module.__init__(self)
+        self.net = elu_mlp(feat_dim, bins, units, layers, outscale=0.0)
+        self.slow = copy.deepcopy(self.net)
+        for p in self.slow.parameters():
+            p.requires_grad_(False)
+
+
+class DreamSACBehavior(Behavior):
+    def reset(self, streams: list[str] | None = None) -> None:
+        cfg = self.cfg
+        u, n = cfg["ac_units"], cfg["ac_layers"]
+        self.actor = TanhActor(self.feat_dim, self.action_dim, u, n, cfg["actor_min_std"],
+                               cfg["actor_max_std"])
+        self.critics = nn.ModuleDict({k: EluCritic(self.feat_dim, u, n, cfg["bins"])
+                                      for k in self.streams})
+        from agents.dreamer.behavior import ReturnNormalizer
+        self.retnorms = nn.ModuleDict({k: ReturnNormalizer(cfg["retnorm_decay"],
+                                                           cfg["retnorm_floor"])
+                                       for k in self.streams})
+        self.actor_opt = adam(self.actor.parameters(), cfg["lr_actor_critic"], cfg["eps_ac"])
+        critic_params = [p for c in self.critics.values() for p in c.net.parameters()]
+        self.critic_opt = adam(critic_params, cfg["lr_actor_critic"], cfg["eps_ac"])

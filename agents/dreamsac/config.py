@@ -1,0 +1,96 @@
+"""DreamSAC hyperparameters as data: the backbone's keys plus DreamSAC's own (Table 7).
+
+Presets (size and batch; ``smoke`` → tiny, ``cpu`` → small, ``paper`` → paper):
+
+- ``tiny`` — CI wiring checks: 3 slots of 2 × 8, an 8-wide trunk, batch 4 × 16.
+- ``small`` — this 2-core CPU (bench/README.md, "DreamSAC (issue 6)"): the paper's slot
+  layout (6 slots, 2 × 64, 3 iterations) on a 16-wide trunk, a 2-layer 64-wide H_phi, the
+  backbone's small recurrent size, batch 16 × 32.
+- ``paper`` — §7.2 and Table 7: ResNet-18 trunk (width 64, two stages), 6 slots of 128,
+  H_phi 4 layers × 4 heads × 128, actor and critic 4 × 256 ELU, batch 50 × 64.
+
+Ablation switches (``--set``): ``tau``, ``lambda_s``, ``train_integrator`` /
+``imag_integrator`` (Table 10), ``exploration`` (Table 8: ``symmetry`` = RND annealed into
+|ΔH| (the paper's), ``symmetry_only``, ``rnd``, ``icm``, ``p2e``, ``none``), ``t_anneal``
+(None: Table 6's value for the task scaled by pretrain_steps / 2·10⁶), ``vr_scale`` (γ).
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+from agents.dreamer import config as base
+
+__all__ = ["DEFAULTS", "PRESETS", "BUDGETS", "EXPLORATION", "resolve_config"]
+
+EXPLORATION = {"symmetry": ("intr",), "symmetry_only": ("intr",), "rnd": ("rnd",),
+               "icm": ("icm",), "p2e": ("p2e",), "none": ()}
+
+DEFAULTS: dict[str, Any] = dict(base.DEFAULTS)
+DEFAULTS.update({
+    "preset": "small",
+    # --- SAVi encoder (§7.2.1)
+    "resnet_width": 16, "resnet_stages": 2, "slot_in": 64,
+    "num_slots": 6, "slot_dim": 128, "slot_iters": 3, "slot_mlp": 256,
+    "min_std": 0.1,
+    # --- Hamiltonian prior (§6.2, §7.2.2-3)
+    "ham_width": 64, "ham_layers": 2, "ham_heads": 4, "ham_rbf": 8,
+    "ham_separable": False, "spatial_dim": 3, "dt": 0.1,
+    "train_integrator": "euler", "imag_integrator": "leapfrog",
+    "imag_noise": False,          # imagination follows the prior mean (the integrator)
+    # --- losses (§7.1, Table 7); beta_dyn / beta_rep / free_bits are the backbone's
+    "vr_scale": 1.0, "tau": 0.07, "vr_frames": None,   # None: batch_size frames
+    # --- exploration (§6.4)
+    "exploration": "symmetry", "t_anneal": None, "t_anneal_reference": 2_000_000,
+    # --- behaviour (§7.2.4, Eq. 6)
+    "ac_units": 256, "ac_layers": 4, "lambda_s": 0.01,
+})
+
+_TINY = dict(base.PRESETS["tiny"])
+_TINY.update({"resnet_width": 8, "resnet_stages": 2, "slot_in": 16, "num_slots": 3,
+              "slot_dim": 16, "slot_iters": 3, "slot_mlp": 16, "ham_width": 16,
+              "ham_layers": 1, "ham_heads": 2, "ham_rbf": 4, "ac_units": 16, "ac_layers": 1,
+              "vr_frames": 4})
+_SMALL = dict(base.PRESETS["small"])
+_SMALL.update({"resnet_width": 16, "resnet_stages": 2, "slot_in": 64, "num_slots": 6,
+               "slot_dim": 128, "slot_iters": 3, "slot_mlp": 128, "ham_width": 64,
+               "ham_layers": 2, "ham_heads": 4, "ham_rbf": 8, "ac_units": 256, "ac_layers": 2,
+               "vr_frames": 16})
+_PAPER = dict(base.PRESETS["paper"])
+_PAPER.update({"resnet_width": 64, "resnet_stages": 2, "slot_in": 128, "num_slots": 6,
+               "slot_dim": 128, "slot_iters": 3, "slot_mlp": 256, "ham_width": 128,
+               "ham_layers": 4, "ham_heads": 4, "ham_rbf": 16, "ac_units": 256,
+               "ac_layers": 4, "vr_frames": 50})
+PRESETS: dict[str, dict[str, Any]] = {"tiny": _TINY, "small": _SMALL, "paper": _PAPER}
+BUDGETS = dict(base.BUDGETS)
+SIZE_KEYS = tuple(k for k in PRESETS["small"] if k not in base.DATA_KEYS)
+
+
+def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None = None
+                   ) -> dict[str, Any]:
+    """DEFAULTS ← preset ← the config's keys (the backbone's rules, DreamSAC's keys)."""
+    config = dict(config or {})
+    budget = budget or config.get("budget")
+    unknown = sorted(set(config) - set(DEFAULTS) - base._evaluator_keys())
+    if unknown:
+        raise ValueError(f"unknown DreamSAC config keys: {unknown}")
+    if budget is not None and budget not in BUDGETS:
+        raise ValueError(f"unknown budget {budget!r}; expected one of {sorted(BUDGETS)}")
+    preset = config.get("preset") or BUDGETS.get(budget or "", DEFAULTS["preset"])
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
+    origin = config.get("defaults_preset")
+    if origin in PRESETS and origin != preset:
+        for key in SIZE_KEYS:
+            if key in config and config[key] == PRESETS[origin][key]:
+                del config[key]
+    out = dict(DEFAULTS)
+    out.update(PRESETS[preset])
+    out.update(config)
+    out["preset"] = preset
+    out["defaults_preset"] = preset
+    if out["exploration"] not in EXPLORATION:
+        raise ValueError(f"unknown exploration {out['exploration']!r}; "
+                         f"expected one of {sorted(EXPLORATION)}")
+    if out["slot_dim"] % 2:
+        raise ValueError("slot_dim must be even (q and p halves)")
+    return out

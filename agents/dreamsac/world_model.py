@@ -1,0 +1,273 @@
+"""DreamSAC's world model pieces, plugged into the backbone's ``WorldModel`` (§6.2, §7).
+
+:class:`SlotHamiltonianDynamics` implements the backbone's dynamics protocol
+(:mod:`agents.dreamer.rssm`), so the backbone's world model, behaviour learner and reward
+streams run on it unchanged. State (a dict, like the RSSM's):
+
+- ``deter`` ``[..., Dh]`` — the recurrent state h_t, a GRU over (Z_{t-1}, a_{t-1}). It is
+  history for the posterior q_phi(Z_t | x_t, h_t) and context for the decoder and every
+  head; the prior never reads it (§7.1: the prior is Markov on Z);
+- ``z`` ``[..., N, 2d]`` — the latent Z_t = (q, p): per slot q = z[..., :d], p = z[..., d:]
+  (d = 64); the first 3 coordinates of q are spatial (the Hamiltonian core's convention);
+- ``mean``, ``std`` — the Gaussian the sample came from (posterior or prior);
+- ``slots`` ``[..., N, S]`` — the slot-attention output, carried to initialise the next
+  frame's slots (SAVi's temporal prediction; imagination carries them unchanged).
+
+Posterior: h_t → SAVi predictor (residual MLP on the previous slots plus a projection of
+h_t) → Slot Attention (3 rounds) on the trunk's features of x_t → per-slot MLP on
+[slot, h_t] → mean and std (softplus + min_std) of Z_t.
+
+Prior: p_phi(Z_t | Z_{t-1}, a_{t-1}) = N(Φ(Z_{t-1}, a_{t-1}), σ(Φ)) with Φ one step of the
+Hamiltonian integrator (Euler in world-model training, ``train_integrator``; leapfrog in
+imagination and open-loop prediction, ``imag_integrator``) and σ a per-coordinate head on
+the predicted mean. At an episode's first step the prior is N(0, I).
+In ``observe`` the prior of every step is computed from the *detached* posterior sample
+of the previous step, in one batched integrator call over B × T: L_dyn = KL[sg(q) || p]
+trains H_phi, g_phi and σ only; L_rep = KL[q || sg(p)] trains the encoder only (Eq. 19).
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .augment import ViewAugment
+from .contrastive import info_nce
+from .encoder import ResNetTrunk, SlotAttention
+from .hamiltonian import HamiltonianDynamics
+
+__all__ = ["gaussian_kl", "SlotHamiltonianDynamics", "SlotDecoder", "ViewpointLoss",
+           "make_trunk"]
+
+State = dict[str, torch.Tensor]
+
+
+def gaussian_kl(m1, s1, m2, s2) -> torch.Tensor:
+    """KL[N(m1, s1²) || N(m2, s2²)] summed over the last two axes (slots, coordinates)."""
+    var1, var2 = s1 * s1, s2 * s2
+    kl = torch.log(s2 / s1) + (var1 + (m1 - m2) ** 2) / (2.0 * var2) - 0.5
+    return kl.sum((-1, -2))
+
+
+def make_trunk(cfg: Mapping[str, Any], image_size: int, channels: int) -> ResNetTrunk:
+    return ResNetTrunk(cfg["resnet_width"], cfg["resnet_stages"], image_size,
+                       cfg["slot_in"], channels)
+
+
+class SlotHamiltonianDynamics(nn.Module):
+    def __init__(self, locations: int, loc_dim: int, action_dim: int, cfg: Mapping[str, Any]):
+        super().__init__()
+        self.n, self.d = cfg["num_slots"], cfg["slot_dim"] // 2
+        self.slot_dim = cfg["slot_dim"]
+        self.locations, self.loc_dim = locations, loc_dim
+        self.action_dim = action_dim
+        self.deter_dim = cfg["deter"]
+        self.min_std = cfg["min_std"]
+        self.train_integrator = cfg["train_integrator"]
+        self.imag_integrator = cfg["imag_integrator"]
+        self.imag_noise = bool(cfg["imag_noise"])
+        self.feat_dim = self.deter_dim + self.n * self.slot_dim
+        self.generator: torch.Generator | None = None
+        S, Dh, hid = self.slot_dim, self.deter_dim, cfg["hidden"]
+        # --- recurrent state h_t
+        self.gru_in = nn.Sequential(nn.Linear(self.n * S + action_dim, hid), nn.LayerNorm(hid),
+                                    nn.ELU())
+        self.gru = nn.GRUCell(hid, Dh)
+        self.initial_deter = nn.Parameter(torch.zeros(Dh))
+        # --- posterior path (frozen with the encoder)
+        self.slot_init = nn.Parameter(torch.randn(self.n, S) * 0.1)
+        self.predictor = nn.Sequential(nn.LayerNorm(S), nn.Linear(S, S), nn.ELU(), nn.Linear(S, S))
+        self.pred_h = nn.Linear(Dh, S)
+        self.slot_attn = SlotAttention(loc_dim, S, cfg["slot_iters"], cfg["slot_mlp"])
+        self.post_net = nn.Sequential(nn.Linear(S + Dh, hid), nn.ELU(), nn.Linear(hid, 2 * S))
+        # --- prior: the controlled Hamiltonian and a std head
+        self.ham = HamiltonianDynamics(
+            action_dim, slot_dim=self.d, spatial_dim=cfg["spatial_dim"],
+            separable=cfg["ham_separable"], integrator=self.train_integrator, dt=cfg["dt"],
+            width=cfg["ham_width"], layers=cfg["ham_layers"], heads=cfg["ham_heads"],
+            n_rbf=cfg["ham_rbf"])
+        self.prior_std = nn.Linear(S, S)
+        nn.init.zeros_(self.prior_std.weight)
+        nn.init.zeros_(self.prior_std.bias)
+
+    # -- protocol ---------------------------------------------------------------------
+    def feat(self, state: State) -> torch.Tensor:
+        return torch.cat([state["deter"], state["z"].flatten(-2)], -1)
+
+    def deter(self, state: State) -> torch.Tensor:
+        return state["deter"]
+
+    def stoch(self, state: State) -> torch.Tensor:
+        return state["z"].flatten(-2)
+
+    def qp(self, state: State) -> tuple[torch.Tensor, torch.Tensor]:
+        z = state["z"]
+        return z[..., :self.d], z[..., self.d:]
+
+    def energy(self, state: State) -> torch.Tensor:
+        return self.ham.energy(*self.qp(state))
+
+    def initial(self, batch: int) -> State:
+        p = self.slot_init
+        z = p.new_zeros(batch, self.n, self.slot_dim)
+        return {"deter": torch.tanh(self.initial_deter).expand(batch, -1), "z": z,
+                "mean": z, "std": torch.ones_like(z),
+                "slots": p.unsqueeze(0).expand(batch, -1, -1)}
+
+    def posterior_parameters(self) -> list[nn.Parameter]:
+        mods = (self.predictor, self.pred_h, self.slot_attn, self.post_net)
+        return [self.slot_init] + [p for m in mods for p in m.parameters()]
+
+    def kl(self, lhs: State, rhs: State) -> torch.Tensor:
+        return gaussian_kl(lhs["mean"], lhs["std"], rhs["mean"], rhs["std"])
+
+    # -- pieces -------------------------------------------------------------------------
+    def _sample(self, mean, std, sample: bool) -> torch.Tensor:
+        if not sample:
+            return mean
+        eps = torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype,
+                          device=mean.device)
+        return mean + std * eps
+
+    def _std(self, raw: torch.Tensor) -> torch.Tensor:
+        return F.softplus(raw + 0.5413) + self.min_std      # softplus(0.5413) = 1
+
+    def _recur(self, state: State, action: torch.Tensor) -> torch.Tensor:
+        action = action / torch.clamp(action.abs(), min=1.0).detach()
+        x = self.gru_in(torch.cat([state["z"].flatten(-2), action], -1))
+        return self.gru(x, state["deter"])
+
+    def _reset(self, state: State, action: torch.Tensor, is_first: torch.Tensor):
+        if not bool(is_first.any()):
+            return state, action
+        init = self.initial(is_first.shape[0])
+        m = is_first.to(torch.bool).view(-1, 1)
+        out = {k: torch.where(m.view(-1, *([1] * (v.dim() - 1))), init[k], v)
+               for k, v in state.items()}
+        return out, torch.where(m, torch.zeros_like(action), action)
+
+    def _posterior(self, state: State, deter: torch.Tensor, kv, sample: bool) -> State:
+        prev = state["slots"]
+        init = prev + self.predictor(prev) + self.pred_h(deter).unsqueeze(-2)
+        slots, _ = self.slot_attn(None, init, kv)
+        h = deter.unsqueeze(-2).expand(*slots.shape[:-1], deter.shape[-1])
+        mean, raw = self.post_net(torch.cat([slots, h], -1)).chunk(2, -1)
+        std = self._std(raw)
+        return {"deter": deter, "z": self._sample(mean, std, sample), "mean": mean,
+                "std": std, "slots": slots}
+
+    def _locs(self, embed: torch.Tensor) -> torch.Tensor:
+        return embed.reshape(*embed.shape[:-1], self.locations, self.loc_dim)
+
+    def encode_frames(self, embed: torch.Tensor) -> torch.Tensor:
+        """Posterior mean ``[K, N, S]`` of single frames from a fresh state (for L_vr)."""
+        state = self.initial(embed.shape[0])
+        kv = self.slot_attn.keys_values(self._locs(embed))
+        return self._posterior(state, state["deter"], kv, sample=False)["mean"]
+
+    def prior_from(self, z: torch.Tensor, action: torch.Tensor, integrator: str | None = None,
+                   create_graph: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Prior (mean, std) of the next Z from Z ``[..., N, S]`` and action ``[..., A]``."""
+        q, p = z[..., :self.d], z[..., self.d:]
+        q1, p1 = self.ham.step(q, p, action, integrator=integrator or self.train_integrator,
+                               create_graph=create_graph)
+        mean = torch.cat([q1, p1], -1)
+        return mean, self._std(self.prior_std(mean))
+
+    def obs_step(self, state: State, prev_action: torch.Tensor, embed: torch.Tensor,
+                 is_first: torch.Tensor, sample: bool = True) -> State:
+        state, prev_action = self._reset(state, prev_action, is_first)
+        deter = self._recur(state, prev_action)
+        kv = self.slot_attn.keys_values(self._locs(embed))
+        return self._posterior(state, deter, kv, sample)
+
+    def observe(self, embed: torch.Tensor, prev_action: torch.Tensor, is_first: torch.Tensor,
+                state: State | None = None) -> tuple[State, State]:
+        b, t = embed.shape[:2]
+        if state is None:
+            state = self.initial(b)
+        k_all, v_all = self.slot_attn.keys_values(self._locs(embed))    # all frames at once
+        posts = []
+        z0 = state["z"]
+        for i in range(t):
+            state, act = self._reset(state, prev_action[:, i], is_first[:, i])
+            deter = self._recur(state, act)
+            state = self._posterior(state, deter, (k_all[:, i], v_all[:, i]), sample=True)
+            posts.append(state)
+        post = {k: torch.stack([s[k] for s in posts], 1) for k in posts[0]}
+        # prior of every step from the detached previous posterior sample, batched over B×T
+        prev_z = torch.cat([z0.unsqueeze(1), post["z"][:, :-1]], 1).detach()
+        mean, std = self.prior_from(prev_z, prev_action)
+        first = is_first.to(torch.bool).view(b, t, 1, 1)
+        mean = torch.where(first, torch.zeros_like(mean), mean)
+        std = torch.where(first, torch.ones_like(std), std)
+        prior = {"deter": post["deter"], "z": mean, "mean": mean, "std": std,
+                 "slots": post["slots"]}
+        return post, prior
+
+    def img_step(self, state: State, action: torch.Tensor, integrator: str | None = None
+                 ) -> State:
+        deter = self._recur(state, action)
+        mean, std = self.prior_from(state["z"], action, integrator or self.imag_integrator,
+                                    create_graph=False)
+        z = self._sample(mean, std, self.imag_noise)
+        return {"deter": deter, "z": z, "mean": mean, "std": std, "slots": state["slots"]}
+
+    def imagine_step(self, state: State, action: torch.Tensor) -> State:
+        return self.img_step(state, action, self.imag_integrator)
+
+
+class SlotDecoder(nn.Module):
+    """[h_t, Z_t] → image ``[N, H, W, C]``: a linear map to 4×4, then 4 transposed convs
+    (4×4, stride 2) with ELU between them (§7.2.4)."""
+
+    def __init__(self, feat_dim: int, depth: int = 32, image_size: int = 64, channels: int = 3):
+        super().__init__()
+        if image_size != 64:
+            raise ValueError("the 4-layer decoder produces 64×64 images")
+        self.top = depth * 8
+        self.inp = nn.Linear(feat_dim, self.top * 16)
+        chans = [self.top, depth * 4, depth * 2, depth, channels]
+        layers: list[nn.Module] = []
+        for i in range(4):
+            layers.append(nn.ConvTranspose2d(chans[i], chans[i + 1], 4, 2, 1))
+            if i < 3:
+                layers.append(nn.ELU())
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        x = F.elu(self.inp(feat)).reshape(-1, self.top, 4, 4)
+        return self.net(x).permute(0, 2, 3, 1)
+
+
+class ViewpointLoss(nn.Module):
+    """γ · L_vr as a backbone ``extra_losses`` plug: K random frames of the batch, two views
+    each, the single-frame posterior means (all slots, flattened) as the embeddings.
+
+    Skipped (zero) when the encoder is frozen (adaptation), since it could train nothing.
+    """
+
+    def __init__(self, image_size: int, cfg: Mapping[str, Any]):
+        super().__init__()
+        self.scale, self.tau = cfg["vr_scale"], cfg["tau"]
+        self.frames = cfg["vr_frames"] or cfg["batch_size"]
+        self.augment = ViewAugment(image_size)
+        self.generator: torch.Generator | None = None
+
+    def views(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        flat = image.reshape(-1, *image.shape[-3:])
+        k = min(self.frames, flat.shape[0])
+        idx = torch.randperm(flat.shape[0], generator=self.generator, device=flat.device)[:k]
+        x = flat[idx]
+        return self.augment(x, self.generator), self.augment(x, self.generator)
+
+    def forward(self, wm, data, embed, post) -> tuple[torch.Tensor, dict[str, float]]:
+        if self.scale == 0 or not any(p.requires_grad for p in wm.encoder.parameters()):
+            return torch.zeros((), device=data["image"].device), {}
+        a, b = self.views(data["image"])
+        za = wm.dynamics.encode_frames(wm.encoder(a)).flatten(1)
+        zb = wm.dynamics.encode_frames(wm.encoder(b)).flatten(1)
+        loss = info_nce(za, zb, self.tau)
+        return self.scale * loss, {"vr_loss": loss.item()}
