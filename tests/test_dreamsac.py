@@ -1,0 +1,417 @@
+"""DreamSAC (agents/dreamsac): modules, losses, exploration, phases, checkpoints, ood-eval.
+
+Fast (tiny preset, batches of 2 × 8), seeded, one torch thread.
+"""
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from agents.dreamsac.agent import DreamSAC, smoothness_penalty
+from agents.dreamsac.augment import ViewAugment, blur_kernel
+from agents.dreamsac.behavior import TanhActor
+from agents.dreamsac.config import PRESETS, resolve_config
+from agents.dreamsac.contrastive import info_nce
+from agents.dreamsac.encoder import ResNetTrunk, SlotAttention, sinusoidal_2d
+from agents.dreamsac.exploration import (AnnealedSymmetry, anneal_weight, scaled_t_anneal,
+                                         symmetry_reward)
+from agents.dreamsac.world_model import SlotDecoder, SlotHamiltonianDynamics, gaussian_kl
+from agents.dreamer.world_model import preprocess
+from ood_suite.evaluator.agent import ADAPT_A, ADAPT_B, EVALUATE, PRETRAIN
+
+OBS = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
+ACT = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def batch(b: int = 2, t: int = 8, seed: int = 0, reward: bool = True) -> dict:
+    rng = np.random.default_rng(seed)
+    obs = np.zeros((b, t, 64, 64, 3), np.uint8)
+    action = rng.uniform(-1, 1, (b, t, 2)).astype(np.float32)
+    for i in range(b):
+        pos = rng.uniform(16, 48, 2)
+        for j in range(t):
+            if j:
+                pos = np.clip(pos + 6 * action[i, j - 1], 4, 60)
+            y, x = pos.astype(int)
+            obs[i, j, y - 4:y + 4, x - 4:x + 4] = (255, 200, 50)
+    out = {"obs": obs, "action": action, "is_first": np.zeros((b, t), bool),
+           "is_terminal": np.zeros((b, t), bool)}
+    out["is_first"][:, 0] = True
+    if reward:
+        out["reward"] = rng.normal(size=(b, t)).astype(np.float32)
+    return out
+
+
+def tiny(seed: int = 0, **kw) -> DreamSAC:
+    return DreamSAC(OBS, ACT, {"preset": "tiny", **kw}, seed=seed)
+
+
+# --- modules -----------------------------------------------------------------------------
+def test_module_shapes_at_paper_slot_layout():
+    cfg = resolve_config({"preset": "tiny", "num_slots": 6, "slot_dim": 128, "slot_in": 32})
+    trunk = ResNetTrunk(width=16, stages=2, image_size=64, out=32)
+    x = torch.rand(3, 64, 64, 3) - 0.5
+    assert trunk.feature_map(x).shape == (3, 32, 8, 8)
+    emb = trunk(x)
+    assert emb.shape == (3, 64 * 32) and trunk.locations == 64
+    dyn = SlotHamiltonianDynamics(trunk.locations, trunk.loc_dim, 2, cfg)
+    b, t = 2, 3
+    post, prior = dyn.observe(emb[None].expand(b, t, -1), torch.zeros(b, t, 2),
+                              torch.tensor([[True, False, False]] * b))
+    for s in (post, prior):
+        assert s["z"].shape == s["mean"].shape == s["std"].shape == (b, t, 6, 128)
+        assert s["deter"].shape == (b, t, cfg["deter"])
+    q, p = dyn.qp(post)
+    assert q.shape == p.shape == (b, t, 6, 64)
+    assert (post["std"] > 0).all() and (prior["std"][:, 0] == 1).all()
+    feat = dyn.feat(post)
+    assert feat.shape == (b, t, dyn.feat_dim) and dyn.feat_dim == cfg["deter"] + 6 * 128
+    assert SlotDecoder(dyn.feat_dim, 4).forward(feat.reshape(b * t, -1)).shape == (6, 64, 64, 3)
+    nxt = dyn.imagine_step({k: v[:, -1] for k, v in post.items()}, torch.ones(b, 2))
+    assert nxt["z"].shape == (b, 6, 128) and dyn.energy(nxt).shape == (b,)
+    actor = TanhActor(dyn.feat_dim, 2, 16, 4)
+    dist = actor(feat[:, 0])
+    a = dist.sample()
+    assert a.shape == (b, 2) and a.abs().max() < 1 and dist.entropy().shape == (b,)
+    assert sum(isinstance(m, torch.nn.ELU) for m in actor.modules()) == 4
+
+
+def test_sinusoidal_position_embedding():
+    pe = sinusoidal_2d(8, 8, 16)
+    assert pe.shape == (8, 8, 16)
+    assert torch.allclose(pe[:, 0, :8], pe[:, 5, :8])      # row half ignores the column
+    assert not torch.allclose(pe[0, :, :8], pe[3, :, :8])
+    assert len({tuple(v.tolist()) for v in pe.reshape(-1, 16)}) == 64    # all distinct
+
+
+def test_slot_attention_is_permutation_equivariant_in_its_slots():
+    torch.manual_seed(0)
+    sa = SlotAttention(in_dim=12, slot_dim=16, iters=3, hidden=32)
+    x = torch.randn(2, 20, 12)
+    slots = torch.randn(2, 5, 16)
+    perm = torch.tensor([3, 0, 4, 1, 2])
+    out, attn = sa(x, slots)
+    out_p, attn_p = sa(x, slots[:, perm])
+    assert torch.allclose(out_p, out[:, perm], atol=1e-5)
+    assert torch.allclose(attn_p, attn[:, perm], atol=1e-6)
+    assert torch.allclose(attn.sum(1), torch.ones(2, 20), atol=1e-4)   # softmax over slots
+    assert not torch.allclose(out[:, 0], out[:, 1])
+
+
+# --- contrastive loss and augmentations ----------------------------------------------------
+def test_info_nce_matches_a_direct_computation():
+    g = torch.Generator().manual_seed(1)
+    k, d, tau = 4, 6, 0.07
+    z1, z2 = torch.randn(k, d, generator=g), torch.randn(k, d, generator=g)
+    views = [*z1, *z2]
+
+    def cos(u, v):
+        return float(u @ v / (u.norm() * v.norm()))
+    total = 0.0
+    for i in range(2 * k):
+        j = (i + k) % (2 * k)
+        num = math.exp(cos(views[i], views[j]) / tau)
+        den = sum(math.exp(cos(views[i], views[m]) / tau) for m in range(2 * k) if m != i)
+        total += -math.log(num / den)
+    assert info_nce(z1, z2, tau).item() == pytest.approx(total / (2 * k), rel=1e-5)
+
+
+def test_info_nce_lower_for_matched_than_shuffled_pairs():
+    g = torch.Generator().manual_seed(2)
+    z = torch.randn(8, 16, generator=g)
+    z2 = z + 0.1 * torch.randn(8, 16, generator=g)
+    shuffled = z2[torch.tensor([1, 2, 3, 4, 5, 6, 7, 0])]
+    assert info_nce(z, z2).item() < 0.1 < info_nce(z, shuffled).item()
+
+
+def test_augmentations_keep_shape_dtype_and_are_seeded():
+    assert blur_kernel(64) == 7 and blur_kernel(224) == 23
+    aug = ViewAugment(64)
+    x = torch.rand(4, 64, 64, 3) - 0.5
+    before = torch.random.get_rng_state()
+    a = aug(x, torch.Generator().manual_seed(5))
+    assert torch.equal(torch.random.get_rng_state(), before)   # global RNG untouched
+    b = aug(x, torch.Generator().manual_seed(5))
+    c = aug(x, torch.Generator().manual_seed(6))
+    assert a.shape == x.shape and a.dtype == x.dtype
+    assert torch.equal(a, b) and not torch.allclose(a, c)
+    assert not torch.allclose(a, x)
+    assert a.min() >= -0.5 - 1e-6 and a.max() <= 0.5 + 1e-6
+    # frame-wise: each frame's view depends on that frame only (nothing temporal)
+    y = x.clone()
+    y[1:] = torch.rand(3, 64, 64, 3) - 0.5
+    assert torch.allclose(aug(y, 5)[0], aug(x, 5)[0], atol=1e-6)
+
+
+# --- exploration ---------------------------------------------------------------------------
+def test_annealing_weight_and_table6_scaling():
+    assert [anneal_weight(t, 100) for t in (-5, 0, 25, 100, 1e6)] == [0.0, 0.0, 0.25, 1.0, 1.0]
+    assert anneal_weight(10, 0) == 1.0
+    assert scaled_t_anneal("OOD/AcrobotSwingup-Train-v0", None) == 200_000
+    assert scaled_t_anneal("OOD/AcrobotSwingup-UnseenGravity-v0", 100_000) == 10_000
+    assert scaled_t_anneal("OOD/HumanoidWalk-Train-v0", 2_000_000) == 1_000_000
+    assert scaled_t_anneal(None, 10) is None
+    agent = tiny()
+    agent.begin_phase(PRETRAIN, env_id="OOD/FetchPush-Train-v0", total_steps=20_000)
+    assert agent.t_anneal == 5_000
+    agent.env_steps = 1_250
+    assert agent.anneal_weight() == 0.25
+    obs = batch()["obs"][:, 0]
+    agent.policy(obs, np.array([True, True]), None, "explore")
+    assert agent.env_steps == 1_252
+    agent.policy(obs, np.array([True, True]), None, "eval")     # eval steps do not count
+    assert agent.env_steps == 1_252
+
+
+class _Dyn:
+    def __init__(self, values):
+        self.values = values
+
+    def energy(self, state):
+        return state["e"]
+
+
+def test_symmetry_reward_and_running_std_normalisation():
+    e = torch.tensor([[1.0, 0.0], [3.0, -1.0], [2.0, -1.0]])    # [H+1, N]
+    r = symmetry_reward(_Dyn(None), {"e": e})
+    assert torch.equal(r, torch.tensor([[2.0, 1.0], [1.0, 0.0]]))
+    stream = AnnealedSymmetry(rnd=None)
+    assert stream.w == 1.0
+    g = torch.Generator().manual_seed(0)
+    outs, raws = [], []
+    for _ in range(50):
+        e = torch.cumsum(5.0 * torch.randn(9, 16, generator=g), 0)
+        traj = type("T", (), {"dynamics": _Dyn(None), "state": {"e": e}})
+        raws.append(symmetry_reward(_Dyn(None), {"e": e}))
+        outs.append(stream.reward(traj))
+    raw = torch.cat([x.flatten() for x in raws])
+    assert float(stream.sym_rms.std) == pytest.approx(float(raw.double().std(unbiased=False)), rel=1e-4)
+    assert float(stream.sym_rms.mean) == pytest.approx(float(raw.double().mean()), rel=1e-4)
+    assert float(torch.cat([o.flatten() for o in outs[25:]]).std()) == pytest.approx(1.0, abs=0.15)
+    assert float(raw.std()) > 3.0                      # the raw scale was far from 1
+
+
+def test_eq17_mix_of_the_two_normalised_rewards():
+    class FakeRND(torch.nn.Module):
+        def reward(self, traj):
+            return torch.full((2, 3), 4.0)
+    s = AnnealedSymmetry(FakeRND())
+    traj = type("T", (), {"dynamics": _Dyn(None),
+                          "state": {"e": torch.tensor([[0.0] * 3, [1.0] * 3, [3.0] * 3])}})
+    s.w = 0.0
+    assert torch.allclose(s.reward(traj), torch.full((2, 3), 4.0))
+    s.w = 0.25
+    out = s.reward(traj)      # rms now holds r_sym = [1, 2]: std 0.5
+    assert torch.allclose(out, 0.75 * 4.0 + 0.25 * torch.tensor([[1.0] * 3, [2.0] * 3]) / 0.5,
+                          atol=1e-4)
+
+
+def test_smoothness_penalty_form():
+    a = torch.tensor([[[0.0, 0.0]], [[1.0, 0.0]], [[1.0, 2.0]]])   # [T=3, N=1, A=2]
+    assert smoothness_penalty(a, 0.01).item() == pytest.approx(0.01 * (1.0 + 4.0) / 2)
+    assert smoothness_penalty(a[:1], 0.01).item() == 0.0
+    agent = tiny()
+    agent.begin_phase(PRETRAIN)
+    m = agent.train(batch(reward=False))
+    assert m["actor_reg"] > 0
+    off = tiny(lambda_s=0.0)
+    off.begin_phase(PRETRAIN)
+    assert "actor_reg" not in off.train(batch(reward=False))
+
+
+# --- world model losses ----------------------------------------------------------------------
+def test_gaussian_kl_matches_torch_distributions():
+    g = torch.Generator().manual_seed(0)
+    m1, m2 = torch.randn(3, 2, 5, generator=g), torch.randn(3, 2, 5, generator=g)
+    s1, s2 = torch.rand(3, 2, 5, generator=g) + 0.1, torch.rand(3, 2, 5, generator=g) + 0.1
+    ref = torch.distributions.kl_divergence(torch.distributions.Normal(m1, s1),
+                                            torch.distributions.Normal(m2, s2)).sum((-1, -2))
+    assert torch.allclose(gaussian_kl(m1, s1, m2, s2), ref, atol=1e-5)
+
+
+def _grads(loss, params):
+    gs = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+    return sum(0.0 if g is None else float(g.abs().sum()) for g in gs)
+
+
+def test_kl_stop_gradient_directions():
+    agent = tiny()
+    wm = agent.wm
+    data = preprocess(batch(), "cpu")
+    post, prior, _ = wm.observe(data)
+    dyn, rep, _ = wm.kl_losses(post, prior)
+    dyn, rep = dyn.mean(), rep.mean()
+    groups = wm.param_groups()
+    ham = list(wm.dynamics.ham.parameters()) + list(wm.dynamics.prior_std.parameters())
+    enc = groups["encoder"]
+    assert _grads(dyn, ham) > 0 and _grads(dyn, enc) == 0.0      # L_dyn trains the prior
+    assert _grads(rep, enc) > 0 and _grads(rep, ham) == 0.0      # L_rep trains the encoder
+    assert _grads(dyn, list(wm.dynamics.ham.H.parameters())) > 0  # through ∂H (create_graph)
+
+
+def test_integrator_is_a_switch():
+    a, b = tiny(imag_integrator="euler"), tiny(imag_integrator="leapfrog")
+    assert a.wm.dynamics.train_integrator == "euler"
+    state = a.wm.dynamics.initial(2)
+    state["z"] = torch.randn(2, 3, 16, generator=torch.Generator().manual_seed(0))
+    act = torch.ones(2, 2)
+    za = a.wm.dynamics.imagine_step(state, act)["z"]
+    zb = b.wm.dynamics.imagine_step(state, act)["z"]    # same weights (same seed)
+    assert za.shape == zb.shape and not torch.allclose(za, zb)
+    with pytest.raises(ValueError):
+        tiny(train_integrator="rk4")
+    with pytest.raises(ValueError):
+        tiny(exploration="curiosity")
+    with pytest.raises(ValueError):
+        resolve_config({"tua": 0.1})
+
+
+# --- phases --------------------------------------------------------------------------------
+def _snap(params):
+    return [p.detach().clone() for p in params]
+
+
+def _changed(before, params):
+    return any(not torch.equal(a, b) for a, b in zip(before, params))
+
+
+def test_opt_b_changes_H_and_not_the_encoder_opt_a_changes_neither():
+    agent = tiny()
+    agent.begin_phase(PRETRAIN)
+    agent.train(batch(reward=False))
+    wm = agent.wm
+    enc = wm.param_groups()["encoder"]
+    H = list(wm.dynamics.ham.parameters())
+    head = wm.param_groups()["reward"]
+    actor = lambda: list(agent.behavior.actor.parameters())   # noqa: E731 - re-initialised
+    for phase, h_moves in ((ADAPT_A, False), (ADAPT_B, True)):
+        agent.begin_phase(phase)
+        e0, h0, r0, a0 = _snap(enc), _snap(H), _snap(head), _snap(actor())
+        for i in range(2):
+            agent.train(batch(seed=i))
+        assert not _changed(e0, enc), phase
+        assert _changed(h0, H) == h_moves, phase
+        assert _changed(r0, head) and _changed(a0, actor()), phase
+    lrs = {g["name"]: g["lr"] for g in agent.wm_opt.param_groups}
+    assert lrs == {"encoder": 0.0, "dynamics": 1e-5, "reward": 1e-4}
+    assert all(not p.requires_grad for p in enc)
+    # the encoder group is the trunk plus the posterior path, nothing of the prior
+    ids = {id(p) for p in enc}
+    assert all(id(p) not in ids for p in H)
+    assert all(id(p) in ids for p in wm.dynamics.slot_attn.parameters())
+
+
+def test_actor_is_reinitialised_on_adaptation():
+    agent = tiny()
+    agent.begin_phase(PRETRAIN)
+    agent.train(batch(reward=False))
+    before = _snap(agent.behavior.actor.parameters())
+    agent.begin_phase(ADAPT_A)
+    assert _changed(before, list(agent.behavior.actor.parameters()))
+
+
+@pytest.mark.parametrize("exploration", ["symmetry_only", "rnd", "icm", "p2e", "none"])
+def test_exploration_ablations_train(exploration):
+    agent = tiny(exploration=exploration)
+    agent.begin_phase(PRETRAIN)
+    m = agent.train(batch(reward=False))
+    assert all(np.isfinite(v) for v in m.values())
+    if exploration != "none":
+        assert "actor_loss" in m
+    assert ("anneal_w" in m) == (exploration == "symmetry_only")
+
+
+def test_symmetry_stream_switches_from_rnd_to_dH():
+    agent = tiny()
+    agent.begin_phase(PRETRAIN, env_id="OOD/AcrobotSwingup-Train-v0", total_steps=1000)
+    assert agent.t_anneal == 100
+    m0 = agent.train(batch(reward=False))
+    assert m0["anneal_w"] == 0.0 and "rnd_pred_loss" in m0
+    agent.env_steps = 100
+    m1 = agent.train(batch(reward=False))
+    assert m1["anneal_w"] == 1.0 and "rnd_pred_loss" not in m1
+    assert float(agent.streams[0].sym_rms.count) > 0
+
+
+def test_save_load_gives_identical_actions(tmp_path):
+    agent = tiny(seed=3)
+    agent.begin_phase(PRETRAIN)
+    agent.train(batch(reward=False))
+    agent.env_steps = 40
+    path = str(tmp_path / "ck.pt")
+    agent.save(path)
+    other = tiny(seed=99)
+    other.load(path)
+    other.resume_phase(PRETRAIN)
+    obs = batch(seed=4)["obs"]
+    for mode in ("eval", "explore"):
+        sa = sb = None
+        for t in range(3):
+            first = np.array([t == 0] * 2)
+            a1, sa = agent.policy(obs[:, t], first, sa, mode)
+            a2, sb = other.policy(obs[:, t], first, sb, mode)
+            np.testing.assert_array_equal(a1, a2)
+    assert other.env_steps == agent.env_steps
+    m1, m2 = agent.train(batch(seed=5, reward=False)), other.train(batch(seed=5, reward=False))
+    assert m1 == m2
+
+
+def test_eval_is_deterministic_and_evaluate_does_not_learn():
+    agent = tiny()
+    agent.begin_phase(EVALUATE)
+    assert agent.train(batch()) == {}
+    obs = batch()["obs"][:, 0]
+    a1, _ = agent.policy(obs, np.array([True, True]), None, "eval")
+    a2, _ = agent.policy(obs, np.array([True, True]), None, "eval")
+    np.testing.assert_array_equal(a1, a2)
+    assert a1.dtype == np.float32 and a1.shape == (2, 2)
+
+
+def test_presets_are_complete_and_budgets_map():
+    for name, preset in PRESETS.items():
+        assert set(preset) == set(PRESETS["tiny"]), name
+    assert DreamSAC.default_config("smoke")["preset"] == "tiny"
+    assert DreamSAC.default_config("cpu")["preset"] == "small"
+    paper = resolve_config({"preset": "paper"})
+    assert (paper["num_slots"], paper["slot_dim"], paper["slot_iters"]) == (6, 128, 3)
+    assert (paper["tau"], paper["lambda_s"], paper["beta_dyn"], paper["beta_rep"]) == \
+        (0.07, 0.01, 0.5, 0.1)
+    assert (paper["ac_units"], paper["ac_layers"], paper["ham_layers"]) == (256, 4, 4)
+
+
+# --- the evaluator, end to end --------------------------------------------------------------
+def test_dreamsac_completes_a_smoke_job_in_ood_eval(tmp_path, capsys):
+    import json
+    import sqlite3
+
+    from ood_suite.evaluator import cli
+    res = tmp_path / "results.sqlite"
+    rc = cli.main(["run", "--agent", "dreamsac", "--env", "OOD/AcrobotSwingup-Train-v0",
+                   "--protocol", "zeroshot-b", "--budget", "smoke", "--workers", "0",
+                   "--no-progress", "--no-tensorboard", "--results", str(res), "--set",
+                   "pretrain_steps=30", "adapt_steps=24", "eval_episodes=1",
+                   "episode_steps=20", "prefill=10", "train_ratio=16", "checkpoint_every=20",
+                   "log_every=20"])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    db = sqlite3.connect(str(res))
+    status, phases = db.execute("SELECT status, phases FROM jobs").fetchone()
+    db.close()
+    assert status == "done"
+    phases = json.loads(phases)
+    assert [p["phase"] for p in phases] == ["pretrain", "adapt_b", "evaluate"]
+    assert all(p["updates"] > 0 for p in phases[:2])
+    assert "vr_loss" in phases[0]["train_mean"]
+    assert all(np.isfinite(v) for p in phases[:2] for v in p["train_mean"].values())
