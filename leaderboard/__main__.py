@@ -1,0 +1,222 @@
+"""``python -m leaderboard TABLE --budget B [--results PATH] [--backend local|ray]``
+
+Runs the jobs the table needs that are not done yet (evaluator jobs through the
+evaluator's local or Ray backend; measurement jobs in fresh local processes), then writes
+``docs/leaderboard/<table>.md`` and its figure(s). ``all`` does every table and writes
+``LEADERBOARD.md``. ``--no-run`` renders from what is stored (missing cells say so).
+
+Exit codes: 0 rendered (cells may be missing), 1 some job failed, 2 bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from typing import Sequence
+
+TABLES = ("table2", "table5", "table8", "table9", "table10", "table11")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m leaderboard",
+        description="Regenerate the DreamSAC paper's tables from stored results, running "
+                    "only the missing jobs (LEADERBOARD.md).")
+    p.add_argument("tables", nargs="+", metavar="TABLE",
+                   help=f"{', '.join(TABLES)} or all")
+    p.add_argument("--budget", required=True, help="smoke | cpu | paper")
+    p.add_argument("--results", default=None,
+                   help="results database (default runs/results.sqlite, ood-eval's)")
+    p.add_argument("--runs-dir", default=None, help="default: beside --results")
+    p.add_argument("--backend", choices=("local", "ray"), default="local")
+    p.add_argument("--workers", type=int, default=None,
+                   help="concurrent jobs (local default 1; ray default all CPUs)")
+    p.add_argument("--ray-address", default=None)
+    p.add_argument("--seeds", nargs="+", type=int, default=None,
+                   help="training seeds (default: smoke 0 1; cpu 0 1 2; paper 0..4)")
+    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="budget override for every job (changes the job keys)")
+    p.add_argument("--tasks", nargs="+", default=None, metavar="TASK",
+                   help="Table 2: only these catalog tasks' OOD envs (a subset, flagged)")
+    p.add_argument("--no-run", action="store_true", help="render only; run nothing")
+    p.add_argument("--out-dir", default=os.path.join("docs", "leaderboard"))
+    p.add_argument("--leaderboard", default=None,
+                   help="write the combined Markdown here (default with 'all': LEADERBOARD.md)")
+    p.add_argument("--reps", type=int, default=None, help="bootstrap resamples (default 2000)")
+    p.add_argument("--progress", action="store_true", help="the evaluator's progress bar")
+    return p
+
+
+def module(name: str):
+    import importlib
+    return importlib.import_module(f"leaderboard.{name}")
+
+
+def run_table(name: str, ctx, *, run: bool, backend_factory=None, executor=None,
+              progress: bool = False) -> tuple:
+    """Resolve, run what is missing, render one table: (TableOutput, counts)."""
+    from leaderboard import grid
+    mod = module(name)
+    counts = {"jobs": 0, "ran": 0, "skipped": 0, "failed": 0, "measurements": 0,
+              "measured": 0, "measurement_failed": 0, "unavailable_cells": 0}
+    resolved = []
+    if hasattr(mod, "cells"):
+        resolved = grid.resolve_cells(mod.cells(ctx), ctx.budget, ctx.seeds, ctx.extra)
+        counts["unavailable_cells"] = sum(1 for r in resolved if r.reason)
+        if run:
+            c = grid.run_missing(resolved, ctx.store,
+                                 backend_factory() if backend_factory else None,
+                                 runs_dir=ctx.runs_dir, progress=progress,
+                                 **getattr(ctx, "backend_kw", {}))
+        else:
+            jobs = grid.all_jobs(resolved)
+            miss = grid.missing_jobs(resolved, ctx.store)
+            c = {"jobs": len(jobs), "ran": 0, "skipped": len(jobs) - len(miss), "failed": 0}
+        counts.update(jobs=c["jobs"], ran=c["ran"], skipped=c["skipped"], failed=c["failed"])
+    meas = []
+    if hasattr(mod, "measurements"):
+        meas = mod.measurements(ctx, resolved) if name == "table10" else mod.measurements(ctx)
+        counts["measurements"] = len(meas)
+        if run:
+            mc = grid.run_measurements(meas, ctx.mstore, executor=executor)
+            counts["measured"], counts["measurement_failed"] = mc["ran"], mc["failed"]
+    if name == "table10":
+        out = mod.render(ctx, resolved, meas)
+    elif name == "table11":
+        out = mod.render(ctx, meas)
+    else:
+        out = mod.render(ctx, resolved)
+    return out, counts
+
+
+def _rel(path: str, start_dir: str) -> str:
+    return os.path.relpath(os.path.abspath(path), os.path.abspath(start_dir))
+
+
+def with_figures(out, md_path: str) -> str:
+    imgs = "\n".join(f"![{os.path.basename(f)}]({_rel(f, os.path.dirname(md_path) or '.')})"
+                     for f in out.figures)
+    return out.markdown + ("\n" + imgs + "\n" if imgs else "")
+
+
+def banner(budget: str, tasks, seeds) -> str:
+    lines = []
+    if budget != "paper":
+        lines.append(f"> **Budget `{budget}`: these numbers are NOT comparable with the "
+                     f"paper's.** The `{budget}` budget "
+                     + ("(1 000 pretraining + 500 adaptation env steps, tiny models, 2 "
+                        "evaluation episodes) checks that the pipeline runs end to end; it "
+                        "does not train agents to the seed's level." if budget == "smoke"
+                        else "is far below the paper's (Table 7: 2·10⁶ + 5·10⁵ steps).")
+                     + " The paper's printed values sit in their own 'seed' columns; they "
+                       "are never ours.")
+    if tasks:
+        lines.append(f"> **Subset:** Table 2 and its aggregates cover only the OOD envs of "
+                     f"{', '.join(tasks)} — not every env of the catalog.")
+    lines.append(f"> Seeds: {', '.join(map(str, seeds))}. Intervals: 95 % stratified "
+                 f"bootstrap (rliable). Missing cells read '— missing (why)', never 0.")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    a = _parser().parse_args(argv)
+    names = list(TABLES) if "all" in a.tables else a.tables
+    bad = [n for n in names if n not in TABLES]
+    if bad:
+        print(f"leaderboard: unknown table(s) {', '.join(bad)}; available: "
+              f"{', '.join(TABLES)}, all", file=sys.stderr)
+        return 2
+    from ood_suite.evaluator import budgets, protocols as P
+    from ood_suite.evaluator.checkpoint import FileLock
+    from ood_suite.evaluator.store import ResultsStore, StoreError
+    from leaderboard import grid, stats
+    from leaderboard.common import Context
+    if a.budget not in budgets.BUDGETS:
+        print(f"leaderboard: unknown budget {a.budget!r}; available: "
+              f"{', '.join(budgets.BUDGETS)}", file=sys.stderr)
+        return 2
+    try:
+        extra = P.parse_overrides(a.set)
+    except P.ConfigError as e:
+        print(f"leaderboard: {e}", file=sys.stderr)
+        return 2
+    results = a.results or grid.DEFAULT_RESULTS
+    runs_dir = a.runs_dir or os.path.dirname(os.path.abspath(results))
+    seeds = a.seeds if a.seeds is not None else grid.DEFAULT_SEEDS.get(a.budget, [0])
+    try:
+        store = ResultsStore(results)
+    except StoreError as e:
+        print(f"leaderboard: {e}", file=sys.stderr)
+        return 2
+    lock = FileLock(os.path.abspath(results) + ".lock")
+    if not a.no_run and not lock.acquire(timeout=0):
+        print(f"leaderboard: another ood-eval / leaderboard is writing {results}; wait for "
+              f"it or pass --no-run", file=sys.stderr)
+        store.close()
+        return 2
+    mstore = grid.MeasurementStore(store)
+    ctx = Context(a.budget, list(seeds), store, mstore, results, runs_dir, a.out_dir,
+                  a.reps or stats.DEFAULT_REPS, tuple(extra), a.tasks)
+    ctx.backend_kw = {"backend_name": a.backend, "workers": a.workers,
+                      "ray_address": a.ray_address}
+    t0 = time.time()
+    outs, log, failed = [], [], 0
+    try:
+        for n in names:
+            t = time.time()
+            out, c = run_table(n, ctx, run=not a.no_run, progress=a.progress)
+            failed += c["failed"] + c["measurement_failed"]
+            md_path = os.path.join(a.out_dir, f"{n}.md")
+            os.makedirs(a.out_dir, exist_ok=True)
+            with open(md_path, "w") as f:
+                f.write(banner(a.budget, a.tasks if n == "table2" else None, seeds) + "\n"
+                        + with_figures(out, md_path))
+            line = (f"{n}: {c['jobs']} jobs ({c['ran']} run now, {c['skipped']} already done, "
+                    f"{c['failed']} failed, {c['unavailable_cells']} cells unavailable), "
+                    f"{c['measurements']} measurements ({c['measured']} run now); "
+                    f"{time.time() - t:.0f} s")
+            print(f"leaderboard: {line} -> {md_path}", file=sys.stderr, flush=True)
+            outs.append(out)
+            log.append(line)
+    finally:
+        if not a.no_run:
+            lock.release()
+        mstore.close()
+        store.close()
+    lb = a.leaderboard or ("LEADERBOARD.md" if "all" in a.tables else None)
+    if lb:
+        write_leaderboard(lb, outs, a, seeds, log, time.time() - t0, argv)
+        print(f"leaderboard: wrote {lb}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def write_leaderboard(path: str, outs, a, seeds, log, wall_s: float, argv) -> None:
+    cmd = "python -m leaderboard " + " ".join(argv if argv is not None else sys.argv[1:])
+    parts = ["# Leaderboard", "",
+             "<!-- generated by `python -m leaderboard all ...` (leaderboard/); do not edit -->",
+             "", banner(a.budget, a.tasks, seeds),
+             "## How to regenerate", "",
+             "This file (exactly as committed):", "", "```", cmd, "```", "",
+             "CPU budget (hours on a 2-core machine; local process pool):", "", "```",
+             "python -m leaderboard all --budget cpu --results runs/results-cpu.sqlite "
+             "--backend local --workers 2", "```", "",
+             "Paper budget (supplementary Table 7; a Ray cluster):", "", "```",
+             "ray start --head   # or an existing cluster",
+             "python -m leaderboard all --budget paper --results runs/results-paper.sqlite "
+             "--backend ray --ray-address auto", "```", "",
+             "A rerun runs only the jobs not yet done in `--results` (evaluator jobs and "
+             "measurement jobs alike); `--no-run` renders from what is stored.", "",
+             "## This run", ""]
+    parts += [f"- {line}" for line in log]
+    parts += [f"- total wall time of this invocation: {wall_s:.0f} s", ""]
+    for out in outs:
+        parts += [with_figures(out, path), ""]
+    with open(path, "w") as f:
+        f.write("\n".join(parts))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

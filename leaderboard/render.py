@@ -1,0 +1,184 @@
+"""Markdown and PNG output of the tables; the seed's printed values (paper_values.json).
+
+Rules every table follows:
+
+- our numbers and the seed's numbers are in separate columns; a seed column's header says
+  it is the seed's and which section the value comes from; where the seed prints nothing
+  the cell says so;
+- a cell with no done result says ``missing`` and why — never 0;
+- the header of every table gives the budget, the seeds and what the interval is.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Mapping, Sequence
+
+from leaderboard.stats import Estimate
+
+MISSING = "— missing"
+NOT_IN_SEED = "not printed in the seed"
+_PAPER_FILE = os.path.join(os.path.dirname(__file__), "paper_values.json")
+
+
+def paper_values(table: str) -> list[dict[str, Any]]:
+    with open(_PAPER_FILE) as f:
+        return json.load(f).get(table, [])
+
+
+def fmt_num(v: float | None, digits: int = 1) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return MISSING
+    return f"{v:.{digits}f}"
+
+
+def fmt_est(est: Estimate | None, digits: int = 1, missing_reason: str | None = None,
+            expected_n: int | None = None) -> str:
+    """``mean [lo, hi] (n=k)``; ``— missing (why)`` when there is no value."""
+    if est is None:
+        return MISSING + (f" ({missing_reason})" if missing_reason else "")
+    n = f"n={est.n}" + (f" of {expected_n}" if expected_n and est.n < expected_n else "")
+    if est.lo is None:
+        return f"{est.mean:.{digits}f} (no CI, {n})"
+    return f"{est.mean:.{digits}f} [{est.lo:.{digits}f}, {est.hi:.{digits}f}] ({n})"
+
+
+def fmt_paper(entry: Mapping[str, Any] | None, digits: int | None = None) -> str:
+    if entry is None:
+        return NOT_IN_SEED
+    v = entry["value"]
+    s = f"{v:.{digits}f}" if digits is not None else f"{v:g}"
+    return ("≈ " if entry.get("approx") else "") + s + f" ({entry['section']})"
+
+
+def md_escape(s: str) -> str:
+    return str(s).replace("|", "\\|").replace("\n", " ")
+
+
+def markdown_table(headers: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
+    out = ["| " + " | ".join(md_escape(h) for h in headers) + " |",
+           "| " + " | ".join("---" for _ in headers) + " |"]
+    for r in rows:
+        out.append("| " + " | ".join(md_escape(c) for c in r) + " |")
+    return "\n".join(out)
+
+
+def header(title: str, budget: str, seeds: Sequence[int], extra: Sequence[str] = ()) -> str:
+    lines = [f"### {title}", "",
+             f"**Budget `{budget}`, seeds {', '.join(map(str, seeds))} "
+             f"(n = {len(seeds)} per cell).** Ours: mean over seeds and a 95 % "
+             f"stratified-bootstrap interval (rliable) in brackets; \"no CI\" with one "
+             f"seed. Seed columns: the values the DreamSAC supplementary prints "
+             f"(leaderboard/paper_values.json), never ours."]
+    lines += [f"{x}" for x in extra]
+    return "\n".join(lines) + "\n"
+
+
+@dataclass
+class TableOutput:
+    name: str
+    markdown: str
+    figures: list[str] = field(default_factory=list)   # paths written
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+# -- figures -------------------------------------------------------------------------
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def bar_figure(path: str, title: str, labels: Sequence[str],
+               ours: Sequence[Estimate | None], paper: Sequence[float | None] | None = None,
+               ylabel: str = "score", paper_label: str = "seed (paper's printed value)") -> str:
+    """Our means with their intervals as bars; the seed's values as separate markers;
+    missing cells as hatched empty slots labelled 'missing'."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.9 * len(labels) + 2), 3.6))
+    xs = list(range(len(labels)))
+    for x, est in zip(xs, ours):
+        if est is None:
+            ax.bar(x, 0, color="none")
+            ax.text(x, 0, "missing", ha="center", va="bottom", rotation=90, fontsize=8,
+                    color="grey")
+            continue
+        err = None
+        if est.lo is not None:
+            err = [[est.mean - est.lo], [est.hi - est.mean]]
+        ax.bar(x, est.mean, yerr=err, color="#4c72b0", capsize=3,
+               label="ours (mean, 95 % CI)" if x == next(
+                   i for i, e in enumerate(ours) if e is not None) else None)
+    if paper is not None and any(p is not None for p in paper):
+        px = [x for x, p in zip(xs, paper) if p is not None]
+        py = [p for p in paper if p is not None]
+        ax.scatter(px, py, marker="D", color="#dd8452", zorder=3, label=paper_label)
+    ax.set_xticks(xs)
+    ax.set_xticklabels(labels, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def interval_figure(path: str, title: str, ests: Mapping[str, Estimate], xlabel: str) -> str:
+    plt = _plt()
+    names = list(ests)
+    fig, ax = plt.subplots(figsize=(5, 0.5 * max(len(names), 1) + 1.2))
+    for i, n in enumerate(names):
+        e = ests[n]
+        if e.lo is not None:
+            ax.plot([e.lo, e.hi], [i, i], color="#4c72b0", lw=6, alpha=0.5)
+        ax.plot([e.mean], [i], "k|", ms=14)
+    ax.set_yticks(range(len(names)))
+    ax.set_yticklabels(names)
+    ax.set_xlabel(xlabel)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def profile_figure(path: str, title: str, taus, profiles: Mapping[str, Any],
+                   cis: Mapping[str, Any] | None) -> str:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    for name, prof in profiles.items():
+        line, = ax.plot(taus, prof, label=name)
+        if cis is not None and name in cis:
+            ax.fill_between(taus, cis[name][0], cis[name][1], color=line.get_color(),
+                            alpha=0.15)
+    ax.set_xlabel("normalised score τ (DMC return / 1000, Fetch success)")
+    ax.set_ylabel("fraction of runs with score > τ")
+    ax.set_title(title, fontsize=9)
+    ax.set_ylim(-0.02, 1.02)
+    if profiles:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def note_figure(path: str, title: str, text: str) -> str:
+    """A figure that says why there is nothing to plot (instead of an empty plot)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5, 1.8))
+    ax.axis("off")
+    ax.set_title(title, fontsize=9)
+    ax.text(0.5, 0.45, text, ha="center", va="center", wrap=True, fontsize=8)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

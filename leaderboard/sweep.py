@@ -1,0 +1,74 @@
+"""Return tables over a list of agent configurations (Tables 5, 8, 9): shared renderer.
+
+A sweep table has rows (one configuration each) and one or more env columns; each env
+column may be paired with a seed column that names the section its values come from.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+from leaderboard import render as R
+from leaderboard import stats as S
+from leaderboard.common import Context, cell_text, describe_cells, estimate, read_all
+from leaderboard.grid import Cell
+
+
+@dataclass(frozen=True)
+class Row:
+    label: str
+    agent: str
+    overrides: tuple[tuple[str, Any], ...] = ()
+    protocol: str | None = None
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class EnvColumn:
+    label: str                 # column header (ours)
+    env: str
+    paper_header: str | None   # header of the paired seed column (None: no seed column)
+    paper_match: dict | None   # extra keys to find the seed entry (e.g. {"version": "text"})
+
+
+def cells(rows: Sequence[Row], columns: Sequence[EnvColumn]) -> list[Cell]:
+    return [Cell(r.label, c.label, r.agent, c.env, r.protocol, r.overrides)
+            for r in rows for c in columns]
+
+
+def render(ctx: Context, resolved, *, name: str, title: str, rows: Sequence[Row],
+           columns: Sequence[EnvColumn], notes: Sequence[str] = (),
+           paper_of=None) -> R.TableOutput:
+    """``paper_of(row_label, column) -> entry | None`` finds the seed's value."""
+    results = read_all(ctx, resolved)
+    headers = ["configuration"]
+    for c in columns:
+        headers.append(f"{c.label} (ours)")
+        if c.paper_header:
+            headers.append(c.paper_header)
+    body, fig_ours, fig_paper, fig_labels = [], [], [], []
+    for r in rows:
+        line = [r.label + (f" — {r.note}" if r.note else "")]
+        for c in columns:
+            cr = results[(r.label, c.label)]
+            line.append(cell_text(cr, ctx))
+            entry = paper_of(r.label, c) if (paper_of and c.paper_header) else None
+            if c.paper_header:
+                line.append(R.fmt_paper(entry))
+            fig_labels.append(f"{r.label}\n{c.label}" if len(columns) > 1 else r.label)
+            fig_ours.append(estimate(cr, ctx))
+            fig_paper.append(entry["value"] if entry else None)
+        body.append(line)
+    extra = ["Cells: mean return of the evaluation episodes (DMC scale 0–1000). Grid: "
+             + "; ".join(describe_cells(resolved)) + "."] + list(notes)
+    md = R.header(title, ctx.budget, ctx.seeds, extra) + "\n" + R.markdown_table(headers, body)
+    fig = R.bar_figure(ctx.fig(f"{name}.png"), f"{title} (budget {ctx.budget})",
+                       [s.replace("\n", " · ") for s in fig_labels], fig_ours, fig_paper,
+                       ylabel="return")
+    summary = {f"{r.label} | {c.label}": (lambda e: e.as_dict() if e else None)(
+        estimate(results[(r.label, c.label)], ctx)) for r in rows for c in columns}
+    return R.TableOutput(name, md + "\n", [fig], summary)
+
+
+def scale_note(env: str) -> str:
+    return "success rate" if S.family_of(env) == "fetch" else "return"

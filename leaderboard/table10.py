@@ -1,0 +1,186 @@
+"""Table 10 (§10): Euler vs leapfrog at inference, pre-trained DreamSAC on Acrobot.
+
+Two parts, both with the usual resume rule:
+
+1. an evaluator job that pre-trains the model: ``dreamsac`` on
+   ``OOD/AcrobotSwingup-Train-v0`` under ``zeroshot-a`` (seed 0 of the table's seeds —
+   each seed is one model);
+2. one measurement job per model: it loads the job's last good checkpoint, records
+   ``episodes`` rollouts of ``horizon + 1`` frames from the env (random actions for the
+   prediction MSE, zero actions for the energy drift) and asks the agent, once per
+   integrator, for ``integrator_report(frames, actions, integrator, horizon)`` →
+   ``{"mse": ..., "sigma_h": ...}``: the open-loop prediction MSE of the frames over the
+   horizon from the first posterior state, and σ_H, the standard deviation of H_φ(z_t)
+   along the model's own zero-action rollout. An agent may provide that method itself;
+   otherwise :func:`integrator_report` here computes it from the DreamSAC world model
+   (``wm.embed``, ``wm.dynamics.observe`` / ``img_step(..., integrator)`` / ``energy`` /
+   ``feat``, ``wm.decoder``), in the model's image scale (obs/255 − 0.5).
+
+Cells: mean over models (seeds) with a 95 % stratified-bootstrap interval.
+"""
+from __future__ import annotations
+
+import json
+import os
+from typing import Any, Mapping
+
+from leaderboard import render as R
+from leaderboard import stats as S
+from leaderboard.common import Context, paper_lookup
+from leaderboard.grid import Cell, Measurement, agent_class, agent_unavailable
+
+NAME = "table10"
+TITLE = "Table 10 — inference integrator on Acrobot (H = 100): prediction MSE and σ_H"
+AGENT = "dreamsac"
+ENV = "OOD/AcrobotSwingup-Train-v0"
+INTEGRATORS = (("Euler", "euler"), ("Leapfrog", "leapfrog"))
+METRICS = (("Prediction MSE (H=100)", "mse"), ("Energy drift sigma_H", "sigma_h"))
+HORIZON = 100
+EPISODES = {"smoke": 2, "cpu": 8, "paper": 16}
+HOOK = "integrator_report"
+
+
+def cells(ctx: Context) -> list[Cell]:
+    return [Cell("model", "pretrained", AGENT, ENV, "zeroshot-a")]
+
+
+def _blocked(rc, ctx: Context, job) -> str | None:
+    why = agent_unavailable(AGENT)
+    if why:
+        return why
+    cls = agent_class(AGENT)
+    if not hasattr(cls, HOOK) and not hasattr(cls, "build_world_model"):
+        return f"the {AGENT} agent has neither {HOOK}() nor a world model to read"
+    row = ctx.store.get(job.key)
+    if row is None or row["status"] != "done":
+        return "its pre-trained model job is not done"
+    return None
+
+
+def measurements(ctx: Context, resolved) -> list[Measurement]:
+    rc = resolved[0]
+    if rc.reason:
+        return [Measurement(NAME, f"integrators-s{s}", "leaderboard.table10:measure",
+                            ctx.budget, s, {}, (), rc.reason) for s in ctx.seeds]
+    out = []
+    for job in rc.jobs:
+        cfg = {"job_key": job.key_str, "job_dir": os.path.abspath(
+                   os.path.join(ctx.runs_dir, "jobs", job.dirname)),
+               "env": ENV, "horizon": HORIZON, "episodes": EPISODES.get(ctx.budget, 2),
+               "seed": job.spec.seed, "integrators": [k for _, k in INTEGRATORS]}
+        out.append(Measurement(NAME, f"integrators-s{job.spec.seed}",
+                               "leaderboard.table10:measure", ctx.budget, job.spec.seed,
+                               cfg, (AGENT,), _blocked(rc, ctx, job)))
+    return out
+
+
+def measure(config: Mapping[str, Any]) -> dict[str, Any]:
+    import gymnasium as gym
+    import numpy as np
+    import ood_suite  # noqa: F401
+    from ood_suite.evaluator import EVALUATE, protocols as P
+    from ood_suite.evaluator.checkpoint import Checkpoints
+    with open(os.path.join(config["job_dir"], "job.json")) as f:
+        job = P.Job.from_dict(json.load(f))
+    found = Checkpoints(os.path.join(config["job_dir"], "ckpt"), config["job_dir"]).latest_good()
+    if found is None:
+        raise RuntimeError(f"no good checkpoint in {config['job_dir']}")
+    env = gym.make(config["env"])
+    h, n = int(config["horizon"]), int(config["episodes"])
+    rng = np.random.default_rng(int(config["seed"]))
+    agent = agent_class(AGENT)(env.observation_space, env.action_space, dict(job.config),
+                               int(config["seed"]))
+    agent.load(os.path.join(found[0], "agent"))
+    agent.begin_phase(EVALUATE, episodes=n, env_id=config["env"], num_envs=1)
+    rolls = {}
+    for kind in ("random", "zero"):
+        frames, actions = [], []
+        for e in range(n):
+            obs, _ = env.reset(seed=int(rng.integers(2**31)))
+            fs, acts = [obs], []
+            for _ in range(h):
+                a = (rng.uniform(-1, 1, env.action_space.shape) if kind == "random"
+                     else np.zeros(env.action_space.shape)).astype(np.float32)
+                obs, *_ = env.step(a)
+                fs.append(obs)
+                acts.append(a)
+            frames.append(np.stack(fs))
+            actions.append(np.stack(acts))
+        rolls[kind] = (np.stack(frames), np.stack(actions))
+    env.close()
+    out = {}
+    report = (getattr(agent, HOOK) if hasattr(agent, HOOK)
+              else lambda f, a, **kw: integrator_report(agent, f, a, **kw))
+    for integ in config["integrators"]:
+        mse = report(*rolls["random"], integrator=integ, horizon=h)["mse"]
+        sig = report(*rolls["zero"], integrator=integ, horizon=h)["sigma_h"]
+        out[integ] = {"mse": float(mse), "sigma_h": float(sig)}
+    return {"checkpoint": os.path.basename(found[0]), **out}
+
+
+def integrator_report(agent, frames, actions, *, integrator: str, horizon: int
+                      ) -> dict[str, float]:
+    """Open-loop prediction MSE over ``horizon`` steps from the first frame's posterior,
+    and σ_H (std over time of H_φ along the rollout, mean over rollouts)."""
+    import numpy as np
+    import torch
+    wm = agent.wm
+    dev = next(wm.parameters()).device
+    img = torch.as_tensor(np.asarray(frames), device=dev).to(torch.float32) / 255.0 - 0.5
+    act = torch.as_tensor(np.asarray(actions), dtype=torch.float32, device=dev)
+    n = img.shape[0]
+    with torch.enable_grad():   # the integrators differentiate H_phi
+        embed = wm.embed(img[:, :1]).detach()
+        post, _ = wm.dynamics.observe(embed, torch.zeros_like(act[:, :1]),
+                                      torch.ones(n, 1, dtype=torch.bool, device=dev))
+        state = {k: v[:, 0].detach() for k, v in post.items()}
+        errs, energies = [], [wm.dynamics.energy(state).detach().reshape(n)]
+        for t in range(horizon):
+            state = wm.dynamics.img_step(state, act[:, t], integrator)
+            state = {k: v.detach() for k, v in state.items()}
+            pred = wm.decoder(wm.dynamics.feat(state)).detach()
+            errs.append(((pred - img[:, t + 1]) ** 2).mean().item())
+            energies.append(wm.dynamics.energy(state).detach().reshape(n))
+    e = torch.stack(energies, 1)
+    return {"mse": float(np.mean(errs)), "sigma_h": float(e.std(1).mean().item())}
+
+
+def render(ctx: Context, resolved, measurements_: list[Measurement]) -> R.TableOutput:
+    vals: dict = {(m, i): [] for _, m in METRICS for _, i in INTEGRATORS}
+    reasons = []
+    for meas in measurements_:
+        why = meas.unavailable()
+        row = None if why else ctx.mstore.get(meas.key)
+        if why:
+            reasons.append(why)
+        elif row is None or row["status"] != "done":
+            reasons.append("not measured yet" if row is None else
+                           f"measurement {row['status']}: "
+                           f"{str(row.get('error') or '').strip()[-160:]}")
+        else:
+            for _, i in INTEGRATORS:
+                for _, m in METRICS:
+                    vals[(m, i)].append(row["result"][i][m])
+    reason = "; ".join(sorted(set(reasons))) or None
+    headers = ["metric"]
+    for lab, _ in INTEGRATORS:
+        headers += [f"{lab} inference (ours)", f"{lab} (seed: Table 10)"]
+    body, labels, ours, paper = [], [], [], []
+    for mlab, m in METRICS:
+        line = [mlab + " (↓)"]
+        for ilab, i in INTEGRATORS:
+            est = S.cell_estimate(vals[(m, i)], reps=ctx.reps)
+            line.append(R.fmt_est(est, 3, missing_reason=reason, expected_n=len(ctx.seeds)))
+            e = paper_lookup(NAME, row=mlab, col=ilab)
+            line.append(R.fmt_paper(e))
+            labels.append(f"{mlab} {ilab}")
+            ours.append(est)
+            paper.append(e["value"] if e else None)
+        body.append(line)
+    extra = [f"Measurement jobs: one pre-trained `{AGENT}` model per seed "
+             f"(`{ENV}`, zeroshot-a), {EPISODES.get(ctx.budget, 2)} rollouts of H = "
+             f"{HORIZON} steps per measurement; interval over models."]
+    md = R.header(TITLE, ctx.budget, ctx.seeds, extra) + "\n" + R.markdown_table(headers, body)
+    fig = R.bar_figure(ctx.fig(f"{NAME}.png"), f"{TITLE} (budget {ctx.budget})", labels,
+                       ours, paper, ylabel="value (lower is better)")
+    return R.TableOutput(NAME, md + "\n", [fig], {"reason": reason})

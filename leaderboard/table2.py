@@ -1,0 +1,130 @@
+"""Table 2 (main paper): every OOD env of the catalog x {DreamerV3+RND, DreamSAC, oracle}.
+
+Rows come from the catalog (every variant but ``Train`` / ``DistTrain``), columns are the
+three agents. DreamerV3+RND and DreamSAC run the zero-shot protocol (§8.1: "strict OOD
+protocols ... never seen the target configuration"), the oracle is DreamerV3 trained
+from scratch on the target (§8.1). The main paper's Table 2 is not available; the seed
+quotes two of its numbers (§8.1: oracle ≈ 954 and DreamSAC ≈ 321 on Reacher Unseen View).
+
+Across tasks (same grid): IQM with stratified-bootstrap CIs, performance profiles and
+probability of improvement (rliable) on normalised scores (DMC return / 1000, Fetch
+success rate), over the envs where every plotted agent has all its seeds.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from leaderboard import render as R
+from leaderboard import stats as S
+from leaderboard.common import Context, cell_text, describe_cells, paper_lookup, read_all
+from leaderboard.grid import Cell
+
+NAME = "table2"
+TITLE = "Table 2 — OOD envs × {DreamerV3+RND, DreamSAC, oracle}"
+ZERO_SHOT = "zeroshot-a"
+COLUMNS = (("DreamerV3+RND", "dreamerv3-rnd", ZERO_SHOT),
+           ("DreamSAC", "dreamsac", ZERO_SHOT),
+           ("Oracle", "oracle", "oracle"))
+
+
+def ood_envs(tasks: list[str] | None = None) -> list[str]:
+    from ood_suite import catalog
+    return [e.env_id for e in catalog.ENTRIES if e.variant not in ("Train", "DistTrain")
+            and (not tasks or e.task in tasks)]
+
+
+def cells(ctx: Context) -> list[Cell]:
+    return [Cell(env, col, agent, env, proto) for env in ood_envs(ctx.tasks)
+            for col, agent, proto in COLUMNS]
+
+
+def _matrices(ctx, results, envs):
+    mats, why = {}, {}
+    for col, _, _ in COLUMNS:
+        m = np.full((len(ctx.seeds), len(envs)), np.nan)
+        for j, env in enumerate(envs):
+            cr = results[(env, col)]
+            rows = [ctx.store.get(job.key) for job in cr.resolved.jobs]
+            for i, row in enumerate(rows):
+                if row is not None and row["status"] == "done":
+                    v = S.normalise(env, row)
+                    if v is not None:
+                        m[i, j] = v
+        if np.isnan(m).all():
+            reason = next((results[(e, col)].resolved.reason for e in envs
+                           if results[(e, col)].resolved.reason), None)
+            why[col] = reason or "no done result"
+        else:
+            mats[col] = m
+    return mats, why
+
+
+def across_tasks(ctx: Context, results, envs) -> tuple[str, list[str], dict]:
+    mats, why = _matrices(ctx, results, envs)
+    lines = ["#### Across tasks (normalised: DMC return / 1000, Fetch success rate)", ""]
+    figs: list[str] = []
+    summary: dict = {"excluded_agents": why}
+    for col, reason in why.items():
+        lines.append(f"- **{col}**: missing from the aggregates ({reason}).")
+    mask = S.complete_tasks(mats) if mats else np.zeros(len(envs), bool)
+    used = [e for e, k in zip(envs, mask) if k]
+    summary["tasks_used"] = used
+    if not mats or not used:
+        lines.append("- No env has every seed of the plotted agents: no aggregate.")
+        figs.append(R.note_figure(ctx.fig("table2_aggregates.png"), "Table 2 aggregates",
+                                  "no complete results yet: nothing to aggregate"))
+        return "\n".join(lines) + "\n", figs, summary
+    sub = {k: m[:, mask] for k, m in mats.items()}
+    lines.append(f"- Envs used ({len(used)} of {len(envs)}, those where every plotted agent "
+                 f"has all {len(ctx.seeds)} seeds): {', '.join(used)}.")
+    iqms = S.iqm_estimates(sub, reps=ctx.reps)
+    summary["iqm"] = {k: v.as_dict() for k, v in iqms.items()}
+    lines += ["", R.markdown_table(["agent", "IQM [95 % CI] (ours)", "runs × tasks"],
+                                   [[k, R.fmt_est(v, 3), f"{sub[k].shape[0]} × {sub[k].shape[1]}"]
+                                    for k, v in iqms.items()])]
+    names = list(sub)
+    pairs = [(x, y) for x in names for y in names if x != y]
+    poi = S.probability_of_improvement(sub, pairs, reps=ctx.reps)
+    summary["poi"] = {k: v.as_dict() for k, v in poi.items()}
+    if poi:
+        lines += ["", R.markdown_table(["P(X > Y)", "estimate [95 % CI] (ours)"],
+                                       [[k.replace(",", " > "), R.fmt_est(v, 3)]
+                                        for k, v in poi.items()])]
+    taus, prof, cis = S.performance_profiles(sub, reps=ctx.reps)
+    figs.append(R.interval_figure(ctx.fig("table2_iqm.png"),
+                                  f"IQM, budget {ctx.budget} (95 % stratified bootstrap CI)",
+                                  iqms, "IQM of normalised score"))
+    figs.append(R.profile_figure(ctx.fig("table2_profiles.png"),
+                                 f"Performance profiles, budget {ctx.budget}", taus, prof, cis))
+    if poi:
+        figs.append(R.interval_figure(ctx.fig("table2_poi.png"),
+                                      f"Probability of improvement, budget {ctx.budget}",
+                                      {k.replace(",", " > "): v for k, v in poi.items()},
+                                      "P(X > Y)"))
+    return "\n".join(lines) + "\n", figs, summary
+
+
+def render(ctx: Context, resolved) -> R.TableOutput:
+    envs = ood_envs(ctx.tasks)
+    results = read_all(ctx, resolved)
+    headers = ["env (from the catalog)"]
+    for col, _, _ in COLUMNS:
+        headers += [f"{col} (ours)", f"{col} (seed)"]
+    rows = []
+    for env in envs:
+        fetch = S.family_of(env) == "fetch"
+        r = [env + (" — success rate" if fetch else "")]
+        for col, _, _ in COLUMNS:
+            r.append(cell_text(results[(env, col)], ctx, 2 if fetch else 1))
+            r.append(R.fmt_paper(paper_lookup(NAME, row=env, col=col)).replace(
+                R.NOT_IN_SEED, "not in seed"))
+        rows.append(r)
+    scope = (f"Rows restricted to the task(s) {', '.join(ctx.tasks)} of the catalog "
+             f"({len(envs)} of {len(ood_envs())} OOD envs)." if ctx.tasks else
+             f"All {len(envs)} OOD envs of the catalog.")
+    extra = [f"Cells: DMC return (0–1000), Fetch success rate (0–1). {scope} Agents: "
+             + "; ".join(describe_cells(resolved)) + "."]
+    md = R.header(TITLE, ctx.budget, ctx.seeds, extra) + "\n" + R.markdown_table(headers, rows)
+    agg, figs, summary = across_tasks(ctx, results, envs)
+    md += "\n\n" + agg
+    return R.TableOutput(NAME, md, figs, summary)
