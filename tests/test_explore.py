@@ -68,7 +68,7 @@ def test_rnd_reward_is_divided_by_its_running_std():
         ctx = _ctx(preprocess(batch)["image"], torch.zeros(2, 8, 10), batch)
         # what update() must see: the raw error after the obs statistics took this batch
         shadow = copy.deepcopy(rnd)
-        shadow.obs_rms.update(ctx.image.reshape(-1, 64, 64, 3).permute(0, 3, 1, 2))
+        shadow.obs_rms.update(ctx.image.reshape(-1, 64, 64, 3))
         with torch.no_grad():
             raw = shadow.raw_reward(ctx.image).flatten()
         seen.append(raw)
@@ -125,6 +125,10 @@ def test_plan2explore_reward_zero_when_members_agree_and_grows_with_spread():
             means.append(float(p2e.disagreement(x).mean()))
     assert all(a < b for a, b in zip(means, means[1:])), means
     assert means[0] > 0
+    # and it is the members' variance, averaged over the outputs
+    with torch.no_grad():
+        ref = p2e.ensemble(x).var(0, unbiased=False).mean(-1)
+        assert torch.allclose(p2e.disagreement(x), ref, rtol=1e-4, atol=1e-7)
 
 
 def test_plan2explore_reward_is_differentiable_but_not_trained_by_the_actor():
@@ -207,3 +211,26 @@ def test_streams_can_be_combined_on_one_backbone():
     m = agent.train(synthetic_batch(reward=False))
     for name in ("rnd", "p2e", "icm"):
         assert f"{name}_return" in m and f"{name}_scale" in m
+
+
+def test_a_new_reward_stream_plugs_in_by_name():
+    """The interface DreamSAC's |ΔH| bonus will use: register a stream, name it in config."""
+    from agents.dreamer.agent import STREAMS, DreamerV3, register_stream
+    from agents.dreamer.streams import RewardStream
+
+    class Constant(RewardStream):
+        name = "const"
+
+        def reward(self, traj):
+            return torch.ones(traj.feat.shape[0] - 1, traj.feat.shape[1])
+
+    register_stream("const", lambda agent: Constant())
+    try:
+        agent = DreamerV3(OBS, ACT, {"preset": "tiny", "streams": ["const"]}, seed=0)
+        agent.begin_phase(PRETRAIN)
+        m = agent.train(synthetic_batch(reward=False))
+        # a reward of 1 per step: positive λ-returns, its own critic and normaliser
+        assert m["const_reward"] == 1.0 and m["const_return"] > 0
+        assert "const" in agent.behavior.critics and "const" in agent.behavior.retnorms
+    finally:
+        STREAMS.pop("const")

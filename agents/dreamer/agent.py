@@ -161,7 +161,7 @@ class DreamerAgent(Agent):
         return torch.optim.Adam(
             [{"params": groups[k], "name": k, "lr": self.cfg["lr_world_model"]}
              for k in ("encoder", "dynamics", "reward")],
-            lr=self.cfg["lr_world_model"], eps=self.cfg["eps_model"])
+            lr=self.cfg["lr_world_model"], eps=self.cfg["eps_model"], fused=True)
 
     def _share_generator(self) -> None:
         for module in (self.wm, self.behavior, self.streams):
@@ -324,7 +324,13 @@ class DreamerAgent(Agent):
         def make_traj(t: dict) -> Imagined:
             return Imagined(state=t["state"], feat=t["feat"], action=t["action"], dynamics=dyn)
 
-        return self.behavior.update(self.wm, start, start_cont, rewards, weights, make_traj)
+        return self.behavior.update(self.wm, start, start_cont, rewards, weights, make_traj,
+                                    self.actor_regularizer)
+
+    def actor_regularizer(self, traj: Imagined) -> torch.Tensor | None:
+        """Extra actor loss on the imagined trajectory (None: none). DreamSAC's action
+        smoothness λ_s‖a_t - a_{t-1}‖² would go here."""
+        return None
 
     def intrinsic_reward_name(self) -> str | None:
         names = [s.name for s in self.streams]

@@ -24,7 +24,7 @@ import torch.nn as nn
 from torch.profiler import record_function
 
 from .dists import BoundedNormal, TwoHot
-from .nets import MLP
+from .nets import MLP, adam
 
 __all__ = ["lambda_return", "ReturnNormalizer", "Actor", "Critic", "Behavior"]
 
@@ -135,11 +135,9 @@ class Behavior(nn.Module):
         self.retnorms = nn.ModuleDict({k: ReturnNormalizer(cfg["retnorm_decay"],
                                                            cfg["retnorm_floor"])
                                        for k in self.streams})
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg["lr_actor_critic"],
-                                          eps=cfg["eps_ac"])
+        self.actor_opt = adam(self.actor.parameters(), cfg["lr_actor_critic"], cfg["eps_ac"])
         critic_params = [p for c in self.critics.values() for p in c.net.parameters()]
-        self.critic_opt = torch.optim.Adam(critic_params, lr=cfg["lr_actor_critic"],
-                                           eps=cfg["eps_ac"])
+        self.critic_opt = adam(critic_params, cfg["lr_actor_critic"], cfg["eps_ac"])
 
     def act(self, feat: torch.Tensor, explore: bool) -> torch.Tensor:
         dist = self.actor(feat)
@@ -147,10 +145,13 @@ class Behavior(nn.Module):
 
     def update(self, wm, start: dict, start_cont: torch.Tensor,
                rewards: Mapping[str, RewardFn], weights: Mapping[str, float],
-               make_traj: Callable | None = None) -> dict[str, float]:
+               make_traj: Callable | None = None,
+               actor_reg: Callable | None = None) -> dict[str, float]:
         """One actor and critic update from the (detached) start states ``[N, ...]``.
 
-        ``rewards[k](traj) -> [H, N]`` for every stream k with ``weights[k] > 0``.
+        ``rewards[k](traj) -> [H, N]`` for every stream k with ``weights[k] > 0``;
+        ``actor_reg(traj) -> scalar`` (optional) is added to the actor loss (e.g. an
+        action-smoothness penalty).
         """
         cfg = self.cfg
         gamma, lam = cfg["gamma"], cfg["lam"]
@@ -202,6 +203,11 @@ class Behavior(nn.Module):
                 metrics[f"{k}_scale"] = float(scale)
         ent = traj["entropy"][:-1]
         actor_loss = -((adv + cfg["actent"] * ent) * w).mean()
+        if actor_reg is not None:
+            reg = actor_reg(traj_obj)
+            if reg is not None:
+                actor_loss = actor_loss + reg
+                metrics["actor_reg"] = float(reg.detach())
         actor_params = list(self.actor.parameters())
         critic_params = [p for k in active for p in self.critics[k].net.parameters()]
         self.actor_opt.zero_grad(set_to_none=True)

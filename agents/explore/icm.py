@@ -14,7 +14,7 @@ from typing import Any, Mapping
 import torch
 import torch.nn as nn
 
-from agents.dreamer.nets import MLP
+from agents.dreamer.nets import MLP, adam
 from agents.dreamer.streams import Imagined, ReplayContext, RewardStream
 
 __all__ = ["ICM"]
@@ -30,7 +30,7 @@ class ICM(RewardStream):
         self.inverse = MLP(2 * dim, action_dim, units, layers)
         self.forward_model = MLP(dim + action_dim, dim, units, layers)
         self.beta, self.scale, self.clip = cfg["icm_beta"], cfg["icm_scale"], cfg["grad_clip"]
-        self.opt = torch.optim.Adam(self.parameters(), lr=cfg["icm_lr"], eps=1e-8)
+        self.opt = adam(self.parameters(), cfg["icm_lr"], 1e-8)
 
     def forward_error(self, e: torch.Tensor, action: torch.Tensor, e_next: torch.Tensor
                       ) -> torch.Tensor:

@@ -18,7 +18,7 @@ import torch
 import torch.nn as nn
 
 from agents.dreamer.dists import TwoHot
-from agents.dreamer.nets import MLP, init_weights
+from agents.dreamer.nets import MLP, adam, init_weights
 from agents.dreamer.streams import Imagined, ReplayContext, RewardStream
 
 __all__ = ["RunningMeanStd", "RND"]
@@ -36,12 +36,15 @@ class RunningMeanStd(nn.Module):
 
     @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
-        x = x.detach().to(torch.float64).reshape(-1, *self.mean.shape)
+        # batch moments in the input's dtype over a contiguous [N, D] view (a float64 copy
+        # of a 512-image batch cost 0.17 CPU-s); the running merge is in float64
+        x = x.detach().reshape(-1, self.mean.numel())
         n = x.shape[0]
         if n == 0:
             return
-        b_mean = x.mean(0)
-        b_var = x.var(0, unbiased=False)
+        b_mean32 = x.mean(0)
+        b_var = ((x - b_mean32) ** 2).mean(0).to(torch.float64).reshape(self.mean.shape)
+        b_mean = b_mean32.to(torch.float64).reshape(self.mean.shape)
         total = self.count + n
         delta = b_mean - self.mean
         m2 = self.var * self.count + b_var * n + delta ** 2 * self.count * n / total
@@ -87,19 +90,20 @@ class RND(RewardStream):
         for p in self.target.parameters():
             p.requires_grad_(False)
         self.predictor = _conv_net(cfg["rnd_depth"], cfg["rnd_dim"], h, c, extra=2)
-        self.obs_rms = RunningMeanStd((c, h, h))
+        self.obs_rms = RunningMeanStd((h, h, c))        # per pixel, NHWC like the frames
         self.rew_rms = RunningMeanStd(())
         self.head = MLP(feat_dim, cfg["bins"], cfg["units"], cfg["layers"], outscale=0.0)
-        self.opt = torch.optim.Adam(list(self.predictor.parameters())
-                                    + list(self.head.parameters()),
-                                    lr=cfg["rnd_lr"], eps=1e-8)
+        self.opt = adam(list(self.predictor.parameters()) + list(self.head.parameters()),
+                        cfg["rnd_lr"], 1e-8)
         self.clip = cfg["grad_clip"]
 
     def _normalise(self, image: torch.Tensor) -> torch.Tensor:
-        x = image.reshape(-1, *image.shape[-3:]).permute(0, 3, 1, 2)
+        """Per-pixel standardised NHWC frames → NCHW (channels-last) network input."""
+        x = image.reshape(-1, *image.shape[-3:])
         mean = self.obs_rms.mean.to(x.dtype)
         std = self.obs_rms.std.to(x.dtype)
-        return ((x - mean) / std).clamp(-self.obs_clip, self.obs_clip)
+        x = ((x - mean) / std).clamp(-self.obs_clip, self.obs_clip)
+        return x.permute(0, 3, 1, 2)
 
     def raw_reward(self, image: torch.Tensor) -> torch.Tensor:
         """Prediction error per observation (no normalisation of the reward)."""
@@ -114,7 +118,7 @@ class RND(RewardStream):
             return self.raw_reward(image) / self.rew_rms.std.to(torch.float32)
 
     def update(self, ctx: ReplayContext) -> dict[str, float]:
-        self.obs_rms.update(ctx.image.reshape(-1, *ctx.image.shape[-3:]).permute(0, 3, 1, 2))
+        self.obs_rms.update(ctx.image.reshape(-1, *ctx.image.shape[-3:]))
         err = self.raw_reward(ctx.image)                 # [B, T], before this update
         pred_loss = err.mean()
         self.rew_rms.update(err.detach())
