@@ -139,6 +139,17 @@ def performance_profiles(matrices: Mapping[str, np.ndarray], taus: np.ndarray | 
     return taus, prof, cis
 
 
+def poi_fast(x: np.ndarray, y: np.ndarray) -> float:
+    """rliable's probability of improvement, vectorised: per task the Mann-Whitney
+    statistic U / (n m) (ties count half), averaged over tasks. Equal to
+    ``rliable.metrics.probability_of_improvement`` (a test checks it) and much faster,
+    which matters inside the bootstrap."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    gt = (x[:, None, :] > y[None, :, :]).mean(axis=(0, 1))
+    eq = (x[:, None, :] == y[None, :, :]).mean(axis=(0, 1))
+    return float(np.mean(gt + 0.5 * eq))
+
+
 def probability_of_improvement(matrices: Mapping[str, np.ndarray], pairs: Sequence[tuple[str, str]],
                                reps: int = DEFAULT_REPS, seed: int = 0
                                ) -> dict[str, Estimate]:
@@ -149,13 +160,13 @@ def probability_of_improvement(matrices: Mapping[str, np.ndarray], pairs: Sequen
         mx, my = np.asarray(matrices[x], float), np.asarray(matrices[y], float)
         if mx.size == 0 or my.size == 0:
             continue
-        p = float(metrics.probability_of_improvement(mx, my))
+        p = poi_fast(mx, my)
         key = f"{x},{y}"
         if min(mx.shape[0], my.shape[0]) < 2:
             out[key] = Estimate(p, None, None, min(mx.shape[0], my.shape[0]))
             continue
         point, ci = rly.get_interval_estimates(
-            {key: [mx, my]}, lambda a, b: np.array([metrics.probability_of_improvement(a, b)]),
+            {key: [mx, my]}, lambda a, b: np.array([poi_fast(a, b)]),
             reps=reps, confidence_interval_size=CONFIDENCE, random_state=_state(seed))
         out[key] = Estimate(float(point[key][0]), float(ci[key][0, 0]), float(ci[key][1, 0]),
                             min(mx.shape[0], my.shape[0]))

@@ -1,0 +1,305 @@
+"""Leaderboard: aggregation with known answers, rendering every table from a fixture
+results store (written through the store's own API), resume (a second run runs no job),
+and missing results shown as missing, never as 0."""
+from __future__ import annotations
+
+import os
+import re
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+pytest.importorskip("rliable")
+
+from ood_suite.evaluator.store import ResultsStore  # noqa: E402
+
+from leaderboard import grid, render as R, stats as S  # noqa: E402
+from leaderboard.__main__ import run_table  # noqa: E402
+from leaderboard.common import Context, cell_text  # noqa: E402
+
+SEEDS = [0, 1]
+REPS = 300
+
+
+# -- aggregation with known answers ------------------------------------------------------
+def test_iqm_of_a_known_matrix():
+    m = np.arange(1.0, 9.0).reshape(4, 2)           # scores 1..8: middle half is 3, 4, 5, 6
+    assert S.iqm(m) == pytest.approx(4.5)
+    m2 = m.copy()
+    m2[3, 1] = 1000.0                                # an outlier moves the mean, not the IQM
+    assert S.iqm(m2) == pytest.approx(4.5)
+    assert m2.mean() > 100
+
+
+def test_interval_contains_the_true_mean_of_a_synthetic_population():
+    rng = np.random.default_rng(123)
+    x = rng.normal(5.0, 1.0, size=40)
+    est = S.cell_estimate(list(x), reps=1000)
+    assert est.n == 40
+    assert est.mean == pytest.approx(float(np.mean(x)))
+    assert est.lo < 5.0 < est.hi
+    assert est.lo < est.mean < est.hi
+    assert est.hi - est.lo < 1.2                     # ~ 2 * 1.96 / sqrt(40) = 0.62
+    # a population whose mean is far from the sample's is outside the interval
+    assert not (est.lo < 6.0 < est.hi)
+    # IQM over a runs x tasks matrix of a symmetric population: true value 5
+    mat = rng.normal(5.0, 1.0, size=(20, 3))
+    iq = S.iqm_estimates({"a": mat}, reps=500)["a"]
+    assert iq.lo < 5.0 < iq.hi
+
+
+def test_single_and_empty_cells():
+    assert S.cell_estimate([]) is None
+    assert S.cell_estimate([None, None]) is None
+    one = S.cell_estimate([7.0])
+    assert (one.mean, one.lo, one.hi, one.n) == (7.0, None, None, 1)
+    assert "no CI" in R.fmt_est(one)
+
+
+def test_probability_of_improvement_and_profiles():
+    a = np.full((4, 3), 0.9)
+    b = np.full((4, 3), 0.1)
+    poi = S.probability_of_improvement({"a": a, "b": b}, [("a", "b"), ("b", "a")], reps=200)
+    assert poi["a,b"].mean == pytest.approx(1.0)
+    assert poi["b,a"].mean == pytest.approx(0.0)
+    from rliable import metrics
+    rng = np.random.default_rng(0)
+    x, y = rng.random((5, 4)), rng.random((3, 4))
+    x[0, 0] = y[0, 0]                                # a tie counts half
+    assert S.poi_fast(x, y) == pytest.approx(float(metrics.probability_of_improvement(x, y)))
+    taus, prof, _ = S.performance_profiles({"a": a, "b": b}, taus=np.array([0.0, 0.5]),
+                                           reps=200)
+    assert list(prof["a"]) == [1.0, 1.0]
+    assert list(prof["b"]) == [1.0, 0.0]
+
+
+def test_normalisation_and_missing_metric():
+    assert S.normalise("OOD/ReacherHard-UnseenView-v0", {"return_mean": 500.0}) == 0.5
+    assert S.normalise("OOD/FetchPush-HeavyBlock-v0",
+                       {"return_mean": -30.0, "success_rate": 0.25}) == 0.25
+    assert S.normalise("OOD/FetchPush-HeavyBlock-v0", {"return_mean": -30.0}) is None
+    assert S.normalise("OOD/ReacherHard-UnseenView-v0", {"return_mean": None}) is None
+
+
+def test_paper_values_name_their_sections_and_both_table9_versions():
+    for t in ("table2", "table5", "table8", "table9", "table10", "table11"):
+        entries = R.paper_values(t)
+        assert entries, t
+        assert all(e["section"] for e in entries)
+    t9 = R.paper_values("table9")
+    assert {e["version"] for e in t9} == {"text", "table"}
+    assert sorted(e["value"] for e in t9 if e["version"] == "text") == [152.4, 306.5, 321.9]
+    assert any("FetchPush" in e["note"] for e in R.paper_values("table5"))
+
+
+# -- fixture results store ---------------------------------------------------------------
+def _done(store, job, ret, success=None):
+    store.mark_running(job.key, job.to_dict())
+    store.mark_done(job.key, {"metrics": {"return_mean": ret, "success_rate": success,
+                                          "episodes": 2}, "phases": []})
+
+
+@pytest.fixture(scope="module")
+def fixture(tmp_path_factory):
+    """Every table's grid at the smoke budget, written through ResultsStore's API.
+
+    Values: return 100 for seed 0 and 200 for seed 1 (mean 150), Fetch success 0.25 /
+    0.75; left out on purpose: Table 2's oracle on ReacherHard-UnseenGoal (no row) and
+    Table 5's tau=0.5 (a failed row)."""
+    d = tmp_path_factory.mktemp("lb")
+    store = ResultsStore(str(d / "results.sqlite"))
+    ctx = Context("smoke", SEEDS, store, grid.MeasurementStore(store), str(d / "results.sqlite"),
+                  str(d / "runs"), str(d / "figs"), REPS, (), ["ReacherHard", "FetchReach"])
+    from leaderboard import table2, table5, table8, table9, table10
+    resolved = {}
+    for mod in (table2, table5, table8, table9, table10):
+        rs = grid.resolve_cells(mod.cells(ctx), "smoke", SEEDS)
+        assert not [r.reason for r in rs if r.reason]
+        resolved[mod.NAME] = rs
+        for rc in rs:
+            for job in rc.jobs:
+                if store.get(job.key) is not None:
+                    continue                          # shared between tables
+                if (mod.NAME == "table2" and rc.cell.col == "Oracle"
+                        and rc.cell.env == "OOD/ReacherHard-UnseenGoal-v0"):
+                    continue
+                if mod.NAME == "table5" and rc.cell.row == "tau=0.5":
+                    store.mark_running(job.key, job.to_dict())
+                    store.mark_failed(job.key, "Traceback ...\nRuntimeError: boom")
+                    continue
+                fetch = "Fetch" in job.spec.env_id
+                _done(store, job, 100.0 + 100.0 * job.spec.seed,
+                      (0.25 + 0.5 * job.spec.seed) if fetch else None)
+    # measurement rows (Tables 10 and 11), through the measurement store's API
+    for m in table10.measurements(ctx, resolved["table10"]):
+        assert m.unavailable() is None
+        ctx.mstore.mark_running(m.key, m.config)
+        s = m.seed
+        ctx.mstore.mark_done(m.key, {"euler": {"mse": 0.2 + 0.01 * s, "sigma_h": 0.1},
+                                     "leapfrog": {"mse": 0.19, "sigma_h": 0.01 + 0.01 * s}})
+    from leaderboard import table11
+    (m11,) = table11.measurements(ctx)
+    assert m11.config["agents"] == ["dreamerv3", "dreamsac"]
+    ctx.mstore.mark_running(m11.key, m11.config)
+    ctx.mstore.mark_done(m11.key, {"machine": "test", "updates": 3, "agents": {
+        "dreamerv3": {"s_per_update": 1.0, "s_per_update_all": [1.0] * 3, "peak_mib": 100.0,
+                      "memory_kind": "test"},
+        "dreamsac": {"s_per_update": 1.5, "s_per_update_all": [1.5] * 3, "peak_mib": 120.0,
+                     "memory_kind": "test"}}})
+    yield ctx, resolved
+    ctx.mstore.close()
+    store.close()
+
+
+class CountingBackend:
+    """A backend that fails the test if the driver submits anything."""
+    capacity = 1
+
+    def __init__(self):
+        self.submitted = []
+
+    def submit(self, key, job):
+        self.submitted.append(key)
+        raise AssertionError(f"job {key} was submitted although it is done")
+
+    def poll(self, timeout):
+        return []
+
+    def shutdown(self, abort=False):
+        pass
+
+
+@pytest.fixture(scope="module")
+def rendered(fixture):
+    ctx, _ = fixture
+    return {name: run_table(name, ctx, run=False)
+            for name in ("table2", "table5", "table8", "table9", "table10", "table11")}
+
+
+def test_every_table_renders_from_the_fixture_store(rendered):
+    outs = {}
+    for name, (out, counts) in rendered.items():
+        assert counts["ran"] == 0
+        outs[name] = out
+        assert "Budget `smoke`" in out.markdown and "seeds 0, 1" in out.markdown or \
+            name == "table11"
+        for f in out.figures:
+            assert os.path.getsize(f) > 1000 and f.endswith(".png")
+    t2 = outs["table2"].markdown
+    row = next(l for l in t2.splitlines() if l.startswith("| OOD/ReacherHard-UnseenView-v0"))
+    assert row.count("150.0 [") == 3                  # ours: mean of 100 and 200, with a CI
+    assert "≈ 954 (§8.1" in row and "≈ 321 (§8.1" in row   # the seed's, in seed columns
+    fetch = next(l for l in t2.splitlines() if l.startswith("| OOD/FetchReach-UnseenGoal-v0"))
+    assert "0.50 [" in fetch and "success rate" in fetch
+    # rows come from the catalog
+    from leaderboard.table2 import ood_envs
+    assert len([l for l in t2.splitlines() if l.startswith("| OOD/")]) == len(
+        ood_envs(["ReacherHard", "FetchReach"])) == 8
+    assert "IQM" in t2 and "P(X > Y)" in t2
+    t5 = outs["table5"].markdown
+    assert "| tau=0.2 | 150.0 [" in t5 and "245.3 (Table 5" in t5
+    t9 = outs["table9"].markdown
+    assert "306.5 (§9.3 text)" in t9 and "967.43 (Table 9)" in t9
+    assert "seed version 1" in t9 and "seed version 2" in t9
+    t8 = outs["table8"].markdown
+    assert "499.91" in t8 and "not the seed's setting" in t8
+    t10 = outs["table10"].markdown
+    assert "0.205 [" in t10 and "0.215 (Table 10" in t10
+    t11 = outs["table11"].markdown
+    assert "| DreamSAC | 1.50× |" in t11 and "1.20×" in t11 and "1.35 (Table 11" in t11
+
+
+def test_missing_results_show_as_missing_never_zero(fixture, rendered):
+    ctx, _ = fixture
+    out = rendered["table2"][0]
+    row = next(l for l in out.markdown.splitlines()
+               if l.startswith("| OOD/ReacherHard-UnseenGoal-v0"))
+    oracle_ours = row.split(" | ")[5]
+    assert oracle_ours.startswith("— missing") and "not run yet" in oracle_ours
+    assert not re.search(r"(^|\s)0(\.0+)?(\s|$)", oracle_ours)
+    # the env with a missing oracle is left out of the aggregates, and said to be
+    assert "OOD/ReacherHard-UnseenGoal-v0" not in out.summary["tasks_used"]
+    assert "Envs used (7 of 8" in out.markdown
+    t5 = rendered["table5"][0]
+    line = next(l for l in t5.markdown.splitlines() if l.startswith("| tau=0.5"))
+    assert "— missing (2 failed: RuntimeError: boom)" in line
+    # a done row without the metric is missing too (Fetch without a success rate)
+    store = ctx.store
+    job = grid.resolve_cells([grid.Cell("r", "c", "random", "OOD/FetchPush-HeavyBlock-v0",
+                                        "zeroshot-a")], "smoke", [0])[0]
+    store.mark_running(job.jobs[0].key, job.jobs[0].to_dict())
+    store.mark_done(job.jobs[0].key, {"metrics": {"return_mean": -40.0}, "phases": []})
+    cr = grid.read_cell(store, job, S.raw_score)
+    assert cr.values == [None]
+    assert cell_text(cr, ctx).startswith("— missing (no metric")
+
+
+def test_unavailable_agent_renders_missing_with_its_reason(fixture):
+    ctx, _ = fixture
+    rs = grid.resolve_cells([grid.Cell("r", "c", "no-such-agent", "OOD/ReacherHard-UnseenView-v0"),
+                             grid.Cell("r2", "c", "random", "OOD/ReacherHard-UnseenView-v0",
+                                       "zeroshot-a", (("tau", 0.1),))], "smoke", SEEDS)
+    assert rs[0].jobs == [] and "not available" in rs[0].reason
+    assert "cannot configure random" in rs[1].reason and "tau" in rs[1].reason
+    cr = grid.CellResult(rs[0], [], [])
+    assert cell_text(cr, ctx).startswith("— missing (agent 'no-such-agent' is not available")
+
+
+def test_a_second_run_of_a_done_table_runs_no_job(fixture):
+    ctx, resolved = fixture
+    before = {tuple(r[c] for c in ("agent", "env", "seed", "config_hash")): r["completions"]
+              for r in ctx.store.rows()}
+    backend = CountingBackend()
+    out, counts = run_table("table9", ctx, run=True, backend_factory=lambda: backend)
+    assert counts["ran"] == 0 and counts["skipped"] == counts["jobs"] == 12
+    assert backend.submitted == []
+    calls = []
+    mc = grid.run_measurements(
+        __import__("leaderboard.table11", fromlist=["x"]).measurements(ctx), ctx.mstore,
+        executor=lambda f, c: calls.append(f) or {})
+    assert mc["ran"] == 0 and mc["skipped"] == 1 and calls == []
+    after = {tuple(r[c] for c in ("agent", "env", "seed", "config_hash")): r["completions"]
+             for r in ctx.store.rows()}
+    assert after == before
+
+
+def test_missing_jobs_run_once_then_are_skipped(tmp_path):
+    """A real (tiny) grid through the evaluator's in-process backend: the first run runs
+    its job, the second none; a measurement likewise."""
+    store = ResultsStore(str(tmp_path / "r.sqlite"))
+    extra = (("pretrain_steps", 0), ("adapt_steps", 0), ("eval_episodes", 1),
+             ("episode_steps", 5))
+    cells = [grid.Cell("r", "c", "random", "OOD/ReacherHard-UnseenView-v0", "zeroshot-a")]
+    rs = grid.resolve_cells(cells, "smoke", [0], extra)
+    runs = str(tmp_path / "runs")
+    first = grid.run_missing(rs, store, grid.make_backend("local", 0, None, runs),
+                             runs_dir=runs)
+    assert first["ran"] == 1 and first["failed"] == 0
+    row = store.get(rs[0].jobs[0].key)
+    assert row["status"] == "done" and row["episodes"] == 1
+    second = grid.run_missing(rs, store, CountingBackend(), runs_dir=runs)
+    assert second == {"jobs": 1, "ran": 0, "skipped": 1, "failed": 0}
+    assert store.get(rs[0].jobs[0].key)["completions"] == 1
+    ms = grid.MeasurementStore(store)
+    m = grid.Measurement("t", "m", "x:y", "smoke", 0, {"a": 1})
+    calls = []
+    ex = lambda f, c: calls.append(c) or {"v": 3.0}  # noqa: E731
+    assert grid.run_measurements([m], ms, executor=ex)["ran"] == 1
+    assert grid.run_measurements([m], ms, executor=ex)["ran"] == 0
+    assert calls == [{"a": 1}] and ms.get(m.key)["result"] == {"v": 3.0}
+    ms.close()
+    store.close()
+
+
+def test_config_overrides_are_distinct_jobs():
+    rs = grid.resolve_cells([grid.Cell(f"tau={t}", "c", "dreamsac",
+                                       "OOD/ReacherHard-UnseenView-v0", "zeroshot-a",
+                                       (("tau", t),)) for t in (0.05, 0.07, 0.2)], "smoke", [0])
+    hashes = [r.jobs[0].config_hash for r in rs]
+    assert len(set(hashes)) == 3
+    default = grid.resolve_cells([grid.Cell("d", "c", "dreamsac", "OOD/ReacherHard-UnseenView-v0",
+                                            "zeroshot-a")], "smoke", [0])[0]
+    assert default.jobs[0].key == rs[1].jobs[0].key     # tau=0.07 is DreamSAC's default
