@@ -36,11 +36,11 @@ from ood_suite.evaluator.protocols import JobSpec, resolve  # noqa: E402
 from ood_suite.evaluator.runner import RunOptions, env_kwargs_for, run_job  # noqa: E402
 
 
-def bare_loop(job) -> tuple[float, int]:
-    """Seconds and env steps of the same stages without the evaluator."""
+def bare_loop(job) -> tuple[float, float, int]:
+    """Wall seconds, CPU seconds and env steps of the same stages without the evaluator."""
     cfg = job.config
     rng = np.random.default_rng(0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     steps = 0
     for stage in job.stages:
         kwargs = env_kwargs_for(stage.env_id, cfg)
@@ -65,21 +65,21 @@ def bare_loop(job) -> tuple[float, int]:
                 break
         steps += stage_steps
         env.close()
-    return time.perf_counter() - t0, steps
+    return time.perf_counter() - t0, time.process_time() - c0, steps
 
 
-def evaluator(job, tensorboard: bool) -> tuple[float, int, int]:
+def evaluator(job, tensorboard: bool) -> tuple[float, float, int, int]:
     d = tempfile.mkdtemp(prefix="ood-bench-")
     try:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = run_job(job, RunOptions(runs_dir=d, tensorboard=tensorboard, stage_cache=False,
                                       resume=False, log=lambda m: None))
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
     finally:
         shutil.rmtree(d, ignore_errors=True)
     steps = sum(p["env_steps"] for p in res["phases"])
     updates = sum(p["updates"] for p in res["phases"])
-    return dt, steps, updates
+    return dt, dc, steps, updates
 
 
 def main() -> None:
@@ -101,19 +101,24 @@ def main() -> None:
           f"{job.config['train_ratio']:g}, checkpoint every {job.config['checkpoint_every']}, "
           f"TensorBoard {'off' if a.no_tensorboard else 'on'}")
     evaluator(job, not a.no_tensorboard)  # warm-up: imports, first EGL context
-    bare_t, ev_t = [], []
-    for _ in range(a.reps):
-        t, bare_steps = bare_loop(job)
+    bare_t, ev_t, bare_c, ev_c = [], [], [], []
+    for _ in range(a.reps):   # alternate the two sides
+        t, c, bare_steps = bare_loop(job)
         bare_t.append(t)
-        t, ev_steps, updates = evaluator(job, not a.no_tensorboard)
+        bare_c.append(c)
+        t, c, ev_steps, updates = evaluator(job, not a.no_tensorboard)
         ev_t.append(t)
-    b, e = statistics.median(bare_t), statistics.median(ev_t)
-    print(f"bare loop : {b:7.2f} s  {bare_steps / b:8.1f} env steps/s   (runs: "
-          + ", ".join(f"{x:.2f}" for x in bare_t) + ")")
-    print(f"evaluator : {e:7.2f} s  {ev_steps / e:8.1f} env steps/s, {updates} updates   (runs: "
-          + ", ".join(f"{x:.2f}" for x in ev_t) + ")")
-    print(f"overhead  : {100 * (e / b - 1):+.1f} %  (median of {a.reps}; same env steps: "
-          f"{bare_steps} vs {ev_steps})")
+        ev_c.append(c)
+    fmt = lambda xs: ", ".join(f"{x:.2f}" for x in xs)  # noqa: E731
+    med = statistics.median
+    b, e, bc, ec = med(bare_t), med(ev_t), med(bare_c), med(ev_c)
+    print(f"bare loop : wall {b:7.2f} s ({bare_steps / b:7.1f} env steps/s)  CPU {bc:7.2f} s"
+          f"   (wall runs: {fmt(bare_t)}; CPU runs: {fmt(bare_c)})")
+    print(f"evaluator : wall {e:7.2f} s ({ev_steps / e:7.1f} env steps/s)  CPU {ec:7.2f} s"
+          f"   (wall runs: {fmt(ev_t)}; CPU runs: {fmt(ev_c)}); {updates} updates")
+    print(f"overhead  : wall {100 * (e / b - 1):+.1f} %, CPU {100 * (ec / bc - 1):+.1f} %  "
+          f"(medians of {a.reps}; the same {bare_steps} vs {ev_steps} env steps; CPU time is "
+          f"the process's, rendering threads included, and barely moves with other load)")
     if a.cli:
         d = tempfile.mkdtemp(prefix="ood-bench-cli-")
         cmd = [os.path.join(os.path.dirname(sys.executable), "ood-eval"), "--agent", "random",
@@ -125,7 +130,9 @@ def main() -> None:
         shutil.rmtree(d, ignore_errors=True)
         print(f"ood-eval  : {dt:7.2f} s for one {a.budget} job, pixels, end to end "
               f"(process start, imports, worker spawn, store)")
-    print(json.dumps({"bare_s": b, "evaluator_s": e, "overhead_pct": 100 * (e / b - 1)}))
+    print(json.dumps({"bare_s": b, "evaluator_s": e, "bare_cpu_s": bc, "evaluator_cpu_s": ec,
+                      "overhead_wall_pct": 100 * (e / b - 1),
+                      "overhead_cpu_pct": 100 * (ec / bc - 1)}))
 
 
 if __name__ == "__main__":

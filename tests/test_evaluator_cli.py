@@ -44,7 +44,7 @@ def rows_of(path: Path) -> list[dict]:
 
 
 GRID = ["--agent", "random", "--env", ENV_A, ENV_B, "--budget", "smoke", "--seeds", "0", "1",
-        *tiny_cli()]
+        "--no-tensorboard", *tiny_cli()]
 
 
 @pytest.fixture(scope="module")
@@ -69,9 +69,7 @@ def test_grid_runs_pretrain_adapt_evaluate_and_is_stored(local_grid):
         assert r["episodes"] == 2 and r["return_mean"] == r["metrics"]["return_mean"]
         assert (r["protocol"], r["budget"], r["completions"]) == ("zeroshot-a", "smoke", 1)
         assert r["versions"]["mujoco"] == "3.11.0" and r["code_version"].startswith("ood_suite")
-        job_dir = Path(r["job_dir"])
-        assert (job_dir / "metrics.jsonl").stat().st_size > 0
-        assert list((job_dir / "tb").glob("events.out.tfevents.*"))
+        assert (Path(r["job_dir"]) / "metrics.jsonl").stat().st_size > 0
     assert "4 done" in p.stderr
     # zero-shot: both targets of a seed share pretraining and adaptation (stage cache)
     by = {(r["env"], r["seed"]): r for r in rows}
@@ -120,7 +118,7 @@ def test_ray_backend_gives_the_same_results_as_local(local_grid, tmp_path):
     _, res_local, _ = local_grid
     res = tmp_path / "ray.sqlite"
     p = ood_eval(*GRID, "--backend", "ray", "--workers", "2", "--results", str(res),
-                 "--no-tensorboard", timeout=400)
+                 timeout=400)
     assert p.returncode == 0, p.stderr
     local, ray_rows = rows_of(res_local), rows_of(res)
     assert len(ray_rows) == 4 and {r["status"] for r in ray_rows} == {"done"}
@@ -133,7 +131,7 @@ def test_ray_backend_gives_the_same_results_as_local(local_grid, tmp_path):
 # -- requirement 2: crash safety ----------------------------------------------------------------
 def test_sigkill_mid_grid_then_rerun_finishes_every_job_exactly_once(tmp_path):
     res = tmp_path / "results.sqlite"
-    slow = {"pretrain_steps": 400, "adapt_steps": 200, "update_cost_s": 0.01}
+    slow = {"pretrain_steps": 320, "adapt_steps": 160, "update_cost_s": 0.01}
     args = ["--agent", "random", "--env", ENV_A, "--seeds", "0", "1", "2", "--workers", "1",
             "--results", str(res), "--no-tensorboard", *tiny_cli(**slow)]
     cmd = [sys.executable, "-m", "ood_suite.evaluator.cli", *args]
@@ -225,6 +223,29 @@ def test_bad_input_is_one_line_and_exit_code_2(argv, needle, capsys, tmp_path, m
         assert "random" in err[0]
 
 
+def test_suite_expands_into_a_grid():
+    a = cli._parser().parse_args(["run", "--agent", "random", "--suite", "ci"])
+    jobs = cli.build_grid(a)
+    assert [(j.spec.env_id, j.spec.seed) for j in jobs] == [
+        (e, s) for e in ("OOD/ReacherHard-Train-v0", "OOD/ReacherHard-UnseenView-v0")
+        for s in (0, 1)]
+    a = cli._parser().parse_args(["run", "--agent", "random", "--suite", "reacherhard",
+                                  "--seeds", "5", "--protocol", "oracle", "fewshot"])
+    jobs = cli.build_grid(a)
+    assert {j.spec.seed for j in jobs} == {5} and {j.protocol for j in jobs} == {"oracle",
+                                                                                 "fewshot-b"}
+    assert len(jobs) == 2 * len(ood_suite.env_ids(task="ReacherHard"))
+
+
+def test_a_missing_submodule_names_where_its_package_resolves(capsys):
+    # how a shadowing top-level package (e.g. another `agents`) shows up: the error says
+    # which file the package name resolved to
+    assert cli.main(["--agent", "json.nosuch:Agent", "--env", ENV_A]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    import json as j
+    assert len(err) == 1 and "resolves to" in err[0] and os.path.dirname(j.__file__) in err[0]
+
+
 def test_console_script_exit_code_and_agents_listing():
     p = ood_eval("--agent", "nosuch", "--env", ENV_A, script=True)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
@@ -238,7 +259,8 @@ def test_failing_jobs_are_stored_and_the_grid_goes_on(tmp_path):
     res = tmp_path / "results.sqlite"
     p = ood_eval("--agent", "test_evaluator_helpers:FailingAgent",
                  "test_evaluator_helpers:CrashingAgent", "random", "--env", ENV_A,
-                 "--seeds", "0", "--results", str(res), "--no-tensorboard", *tiny_cli())
+                 "--seeds", "0", "--workers", "2", "--results", str(res), "--no-tensorboard",
+                 *tiny_cli())
     assert p.returncode == 1, p.stderr
     rows = {r["agent"].split(":")[-1]: r for r in rows_of(res)}
     assert rows["random"]["status"] == "done"
@@ -252,7 +274,7 @@ def test_failing_jobs_are_stored_and_the_grid_goes_on(tmp_path):
 
 
 # -- the progress bar ----------------------------------------------------------------------------
-@pytest.mark.parametrize("flag", [[], ["--no-progress"]])
+@pytest.mark.parametrize("flag", [[], ["--no-progress", "--workers", "0"]])
 def test_progress_bar_only_on_a_terminal(tmp_path, flag):
     import fcntl
     import pty

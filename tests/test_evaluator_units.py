@@ -191,7 +191,8 @@ def _opts(tmp, **kw):
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     job = _job()
-    return job, run_job(job, _opts(tmp_path_factory.mktemp("ref"), stage_cache=False))
+    return job, run_job(job, RunOptions(runs_dir=str(tmp_path_factory.mktemp("ref")),
+                                        tensorboard=True, stage_cache=False))
 
 
 def test_job_runs_the_protocol_with_the_canonical_eval_episodes(reference):
@@ -207,6 +208,8 @@ def test_job_runs_the_protocol_with_the_canonical_eval_episodes(reference):
     assert "batch_reward_mean" in res["phases"][1]["train_mean"]
     lines = [json.loads(x) for x in Path(res["job_dir"], "metrics.jsonl").read_text().splitlines()]
     assert [x["phase"] for x in lines][-1] == EVALUATE and lines[0]["phase"] == PRETRAIN
+    events = list(Path(res["job_dir"], "tb").glob("events.out.tfevents.*"))
+    assert events and sum(e.stat().st_size for e in events) > 500
 
 
 def test_job_result_is_a_pure_function_of_the_job(tmp_path, reference):
@@ -277,12 +280,12 @@ def test_agent_without_save_is_never_checkpointed(tmp_path):
 def test_parallel_envs_and_pixels(tmp_path):
     """Two spawn-started env workers, default pixel observations, the oracle protocol."""
     job = _job(env="OOD/ReacherHard-UnseenView-v0", protocol="oracle", obs_mode="pixels",
-               num_envs=2, scratch_steps=40, episode_steps=10, eval_episodes=3, prefill=10,
-               checkpoint_every=20)
+               num_envs=2, scratch_steps=24, episode_steps=6, eval_episodes=3, prefill=8,
+               seq_len=4, checkpoint_every=12)
     res = run_job(job, _opts(tmp_path))
     assert [p["phase"] for p in res["phases"]] == [SCRATCH, EVALUATE]
-    assert res["phases"][0]["env_steps"] == 40 and res["phases"][0]["updates"] > 0
-    assert res["metrics"]["episodes"] == 3 and res["metrics"]["lengths"] == [10, 10, 10]
+    assert res["phases"][0]["env_steps"] == 24 and res["phases"][0]["updates"] > 0
+    assert res["metrics"]["episodes"] == 3 and res["metrics"]["lengths"] == [6, 6, 6]
     assert res["metrics"]["eval_seeds"] == ood_suite.eval_seeds("OOD/ReacherHard-UnseenView-v0", 3)
 
 

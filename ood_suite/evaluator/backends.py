@@ -10,8 +10,11 @@ results store. Workers run :func:`ood_suite.evaluator.runner.run_job` on a job's
   evaluator leaves nothing running). ``workers == 0`` runs jobs in the driver (debugging).
 - ``ray``: one ``@ray.remote`` task per job and a ``ray.wait`` loop; ``ray.init`` gets
   ``address="local"`` unless an address is given (a stale cluster file otherwise makes
-  it fail), the dashboard off, and a local instance bound to 127.0.0.1. Ray is the
-  optional extra ``ood-suite[ray]``.
+  it fail) and the dashboard off. Ray is the optional extra ``ood-suite[ray]``. Note:
+  Ray 2.61 maps a requested node address of 127.0.0.1 to the machine's address and its
+  GCS / raylet gRPC servers listen on every interface; ray.init offers no way to confine
+  them to loopback, so on an untrusted network firewall the ports (or run ``ray start``
+  yourself and pass ``--ray-address``).
 """
 from __future__ import annotations
 
@@ -199,8 +202,7 @@ class RayBackend:
         if address:
             kwargs["address"] = address
         else:
-            kwargs.update(address="local", _node_ip_address="127.0.0.1",
-                          num_cpus=max(1, int(workers or os.cpu_count() or 1)))
+            kwargs.update(address="local", num_cpus=max(1, int(workers or os.cpu_count() or 1)))
         self.started = not ray.is_initialized()
         if self.started:
             try:

@@ -64,6 +64,7 @@ class SequenceReplay:
         self.rewarded = rewarded
         self.persist_dir = persist_dir
         self.n = np.zeros(self.S, dtype=np.int64)       # rows ever written per stream
+        self._all = np.arange(self.S)
         self.data: dict[str, np.ndarray] | None = None
         self.chunks: list[dict[int, tuple[str, int, str]]] = [dict() for _ in range(self.S)]
         if persist_dir:
@@ -93,7 +94,16 @@ class SequenceReplay:
         rows = self._row_arrays(obs, action, reward, is_first, is_terminal, is_last)
         if self.data is None:
             self._allocate(rows, batched=True)
-        idx = np.arange(self.S) if streams is None else np.asarray(streams)
+        idx = self._all if streams is None else np.asarray(streams)
+        if len(idx) == 1:            # one env: plain indexing is several times cheaper
+            s = int(idx[0])
+            slot = int(self.n[s] % self.cap)
+            for k, v in rows.items():
+                self.data[k][s, slot] = v[0]
+            self.n[s] += 1
+            if self.persist_dir and self.n[s] % self.chunk == 0:
+                self._write_chunk(s, int(self.n[s] // self.chunk) - 1)
+            return
         slots = self.n[idx] % self.cap
         for k, v in rows.items():
             self.data[k][idx, slots] = v
