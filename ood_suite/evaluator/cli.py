@@ -15,7 +15,7 @@ import argparse
 import importlib
 import os
 import sys
-from typing import Any, Sequence
+from typing import Sequence
 
 EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
 SUBCOMMANDS = ("run", "agents", "results", "budgets", "protocols", "suites")
