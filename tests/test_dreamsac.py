@@ -415,3 +415,22 @@ def test_dreamsac_completes_a_smoke_job_in_ood_eval(tmp_path, capsys):
     assert all(p["updates"] > 0 for p in phases[:2])
     assert "vr_loss" in phases[0]["train_mean"]
     assert all(np.isfinite(v) for p in phases[:2] for v in p["train_mean"].values())
+
+
+def test_separable_imagination_carries_the_leapfrog_cache_exactly():
+    from agents.dreamsac import integrators as I
+    agent = tiny(ham_separable=True)
+    d = agent.wm.dynamics
+    g = torch.Generator().manual_seed(0)
+    state = d.initial(4)
+    state["z"] = torch.randn(4, 3, 16, generator=g)
+    act = torch.rand(5, 4, 2, generator=g) * 2 - 1
+    s = state
+    with I.count_grad_evals() as c:
+        for t in range(5):
+            s = d.imagine_step(s, act[t])
+    assert c.n == 6                       # one ∂V/∂q per step, plus one at the start
+    qs, ps = I.rollout(d.ham.H, d.ham.g, state["z"][..., :8], state["z"][..., 8:], act,
+                       method="leapfrog", dt=d.ham.dt)
+    assert torch.allclose(s["z"][..., :8], qs[-1], atol=1e-5)
+    assert torch.allclose(s["z"][..., 8:], ps[-1], atol=1e-5)

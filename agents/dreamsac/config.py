@@ -4,7 +4,9 @@ Presets (size and batch; ``smoke`` → tiny, ``cpu`` → small, ``paper`` → pa
 
 - ``tiny`` — CI wiring checks: 3 slots of 2 × 8, an 8-wide trunk, batch 4 × 16.
 - ``small`` — this 2-core CPU (bench/README.md, "DreamSAC (issue 6)"): the paper's slot
-  layout (6 slots, 2 × 64, 3 iterations) on a 16-wide trunk, a 2-layer 64-wide H_phi, the
+  layout (6 slots, 2 × 64, 3 iterations) on a 16-wide trunk; a *separable* H_phi = T(p) +
+  V(q) with a 1-layer, 32-wide invariant V (leapfrog then costs one ∂V/∂q per imagined
+  step instead of three ∂H, and is exactly symplectic); actor/critic 2 × 256; the
   backbone's small recurrent size, batch 16 × 32.
 - ``paper`` — §7.2 and Table 7: ResNet-18 trunk (width 64, two stages), 6 slots of 128,
   H_phi 4 layers × 4 heads × 128, actor and critic 4 × 256 ELU, batch 50 × 64.
@@ -48,17 +50,18 @@ DEFAULTS.update({
 _TINY = dict(base.PRESETS["tiny"])
 _TINY.update({"resnet_width": 8, "resnet_stages": 2, "slot_in": 16, "num_slots": 3,
               "slot_dim": 16, "slot_iters": 3, "slot_mlp": 16, "ham_width": 16,
-              "ham_layers": 1, "ham_heads": 2, "ham_rbf": 4, "ac_units": 16, "ac_layers": 1,
-              "vr_frames": 4})
+              "ham_layers": 1, "ham_heads": 2, "ham_rbf": 4, "ham_separable": False,
+              "ac_units": 16, "ac_layers": 1, "vr_frames": 4})
 _SMALL = dict(base.PRESETS["small"])
 _SMALL.update({"resnet_width": 16, "resnet_stages": 2, "slot_in": 64, "num_slots": 6,
-               "slot_dim": 128, "slot_iters": 3, "slot_mlp": 128, "ham_width": 64,
-               "ham_layers": 2, "ham_heads": 4, "ham_rbf": 8, "ac_units": 256, "ac_layers": 2,
-               "vr_frames": 16})
+               "slot_dim": 128, "slot_iters": 3, "slot_mlp": 128, "ham_width": 32,
+               "ham_layers": 1, "ham_heads": 4, "ham_rbf": 8, "ham_separable": True,
+               "ac_units": 256, "ac_layers": 2, "vr_frames": 16})
 _PAPER = dict(base.PRESETS["paper"])
 _PAPER.update({"resnet_width": 64, "resnet_stages": 2, "slot_in": 128, "num_slots": 6,
                "slot_dim": 128, "slot_iters": 3, "slot_mlp": 256, "ham_width": 128,
-               "ham_layers": 4, "ham_heads": 4, "ham_rbf": 16, "ac_units": 256,
+               "ham_layers": 4, "ham_heads": 4, "ham_rbf": 16, "ham_separable": False,
+               "ac_units": 256,
                "ac_layers": 4, "vr_frames": 50})
 PRESETS: dict[str, dict[str, Any]] = {"tiny": _TINY, "small": _SMALL, "paper": _PAPER}
 BUDGETS = dict(base.BUDGETS)

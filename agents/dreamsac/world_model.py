@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from .augment import ViewAugment
 from .contrastive import info_nce
 from .encoder import ResNetTrunk, SlotAttention
+from . import integrators as _int
 from .hamiltonian import HamiltonianDynamics
 
 __all__ = ["gaussian_kl", "SlotHamiltonianDynamics", "SlotDecoder", "ViewpointLoss",
@@ -81,7 +82,11 @@ class SlotHamiltonianDynamics(nn.Module):
         self.predictor = nn.Sequential(nn.LayerNorm(S), nn.Linear(S, S), nn.ELU(), nn.Linear(S, S))
         self.pred_h = nn.Linear(Dh, S)
         self.slot_attn = SlotAttention(loc_dim, S, cfg["slot_iters"], cfg["slot_mlp"])
-        self.post_net = nn.Sequential(nn.Linear(S + Dh, hid), nn.ELU(), nn.Linear(hid, 2 * S))
+        # posterior MLP on [slot, h_t]; its first layer is split so h_t's part is one
+        # matmul per step for all slots (no concatenation of h_t onto every slot)
+        self.post_slot = nn.Linear(S, hid)
+        self.post_h = nn.Linear(Dh, hid, bias=False)
+        self.post_net = nn.Sequential(nn.ELU(), nn.Linear(hid, 2 * S))
         # --- prior: the controlled Hamiltonian and a std head
         self.ham = HamiltonianDynamics(
             action_dim, slot_dim=self.d, spatial_dim=cfg["spatial_dim"],
@@ -117,7 +122,8 @@ class SlotHamiltonianDynamics(nn.Module):
                 "slots": p.unsqueeze(0).expand(batch, -1, -1)}
 
     def posterior_parameters(self) -> list[nn.Parameter]:
-        mods = (self.predictor, self.pred_h, self.slot_attn, self.post_net)
+        mods = (self.predictor, self.pred_h, self.slot_attn, self.post_slot, self.post_h,
+                self.post_net)
         return [self.slot_init] + [p for m in mods for p in m.parameters()]
 
     def kl(self, lhs: State, rhs: State) -> torch.Tensor:
@@ -152,8 +158,8 @@ class SlotHamiltonianDynamics(nn.Module):
         prev = state["slots"]
         init = prev + self.predictor(prev) + self.pred_h(deter).unsqueeze(-2)
         slots, _ = self.slot_attn(None, init, kv)
-        h = deter.unsqueeze(-2).expand(*slots.shape[:-1], deter.shape[-1])
-        mean, raw = self.post_net(torch.cat([slots, h], -1)).chunk(2, -1)
+        x = self.post_slot(slots) + self.post_h(deter).unsqueeze(-2)
+        mean, raw = self.post_net(x).chunk(2, -1)
         std = self._std(raw)
         return {"deter": deter, "z": self._sample(mean, std, sample), "mean": mean,
                 "std": std, "slots": slots}
@@ -189,12 +195,13 @@ class SlotHamiltonianDynamics(nn.Module):
         if state is None:
             state = self.initial(b)
         k_all, v_all = self.slot_attn.keys_values(self._locs(embed))    # all frames at once
+        ks, vs = k_all.unbind(1), v_all.unbind(1)     # one backward for all t (not T selects)
         posts = []
         z0 = state["z"]
         for i in range(t):
             state, act = self._reset(state, prev_action[:, i], is_first[:, i])
             deter = self._recur(state, act)
-            state = self._posterior(state, deter, (k_all[:, i], v_all[:, i]), sample=True)
+            state = self._posterior(state, deter, (ks[i], vs[i]), sample=True)
             posts.append(state)
         post = {k: torch.stack([s[k] for s in posts], 1) for k in posts[0]}
         # prior of every step from the detached previous posterior sample, batched over B×T
@@ -209,11 +216,26 @@ class SlotHamiltonianDynamics(nn.Module):
 
     def img_step(self, state: State, action: torch.Tensor, integrator: str | None = None
                  ) -> State:
+        """One imagined step. With a separable H and leapfrog, ∂V/∂q at the new q is carried
+        in the state (``dVdq``) and reused by the next step: one derivative per step."""
         deter = self._recur(state, action)
-        mean, std = self.prior_from(state["z"], action, integrator or self.imag_integrator,
-                                    create_graph=False)
+        integrator = integrator or self.imag_integrator
+        extra = {}
+        if integrator == "leapfrog" and self.ham.separable:
+            z = state["z"]
+            q1, p1, dvdq = _int.separable_leapfrog_step(
+                self.ham.H, self.ham.g, z[..., :self.d], z[..., self.d:], action, self.ham.dt,
+                create_graph=False, dVdq=state.get("dVdq"))
+            mean = torch.cat([q1, p1], -1)
+            std = self._std(self.prior_std(mean))
+            extra["dVdq"] = dvdq
+        else:
+            mean, std = self.prior_from(state["z"], action, integrator, create_graph=False)
         z = self._sample(mean, std, self.imag_noise)
-        return {"deter": deter, "z": z, "mean": mean, "std": std, "slots": state["slots"]}
+        if self.imag_noise:
+            extra.pop("dVdq", None)       # the cache holds only at the integrated point
+        return {"deter": deter, "z": z, "mean": mean, "std": std, "slots": state["slots"],
+                **extra}
 
     def imagine_step(self, state: State, action: torch.Tensor) -> State:
         return self.img_step(state, action, self.imag_integrator)
