@@ -379,6 +379,28 @@ def test_save_load_gives_identical_actions(cls, tmp_path):
     assert m1 == m2
 
 
+def test_resume_mid_adaptation_keeps_the_adapted_actor(tmp_path):
+    agent = tiny(DreamerV3RND, seed=1)
+    agent.begin_phase(PRETRAIN)
+    agent.train(synthetic_batch(reward=False))
+    agent.begin_phase(ADAPT_B)
+    agent.train(synthetic_batch(seed=1))
+    agent.save(str(tmp_path / "mid"))
+    other = tiny(DreamerV3RND, seed=1)
+    other.load(str(tmp_path / "mid"))
+    other.resume_phase(ADAPT_B)                  # must not re-initialise the actor
+    obs = synthetic_batch(seed=9)["obs"]
+    np.testing.assert_array_equal(_rollout(agent, obs, "eval"), _rollout(other, obs, "eval"))
+    assert {g["name"]: g["lr"] for g in other.wm_opt.param_groups}["dynamics"] == 1e-5
+    batch = synthetic_batch(seed=2)
+    assert agent.train(batch) == other.train(batch)
+    # a shared pretraining checkpoint entered with begin_phase does re-initialise
+    fresh = tiny(DreamerV3RND, seed=1)
+    fresh.load(str(tmp_path / "mid"))
+    fresh.begin_phase(ADAPT_A)
+    assert _changed(_params(agent.behavior.actor), fresh.behavior.actor)
+
+
 def test_policy_modes_and_episode_resets():
     agent = tiny(seed=0)
     obs = synthetic_batch()["obs"][:, 0]
