@@ -24,7 +24,6 @@ def resolve_params(task: str, variant: str, overrides: Mapping[str, Any]) -> dic
     Raises TypeError for an unknown kwarg and ValueError (naming the valid range) for a
     value out of range or a shift that does not apply to the task.
     """
-    spec = catalog.TASKS[task]
     unknown = set(overrides) - set(catalog.TRAIN_DEFAULTS)
     if unknown:
         valid = ", ".join(sorted(set(catalog.TRAIN_DEFAULTS) | set(ENV_KWARGS)))

@@ -107,16 +107,19 @@ class DreamerAgent(Agent):
     version = "1"
     #: intrinsic streams of this agent class (names in :data:`STREAMS`)
     default_streams: tuple[str, ...] = ()
+    #: the behaviour learner class and the config resolver (a variant plugs its own)
+    behavior_class = Behavior
+    resolve_config = staticmethod(resolve_config)
 
     @classmethod
     def default_config(cls, budget: str) -> dict[str, Any]:
         if budget not in BUDGETS:
             raise ValueError(f"unknown budget {budget!r}; expected one of {sorted(BUDGETS)}")
-        return resolve_config(None, budget)
+        return cls.resolve_config(None, budget)
 
     def __init__(self, observation_space: gym.Space, action_space: gym.spaces.Box,
                  config: Mapping[str, Any] | None = None, seed: int = 0):
-        cfg = resolve_config(config)
+        cfg = self.resolve_config(config)
         super().__init__(observation_space, action_space, cfg, seed)
         self.cfg = cfg
         if cfg["threads"]:
@@ -127,7 +130,7 @@ class DreamerAgent(Agent):
         self.device = torch.device(dev)
         self.image_shape = _image_shape(observation_space)
         if not isinstance(action_space, gym.spaces.Box):
-            raise ValueError("DreamerV3 here supports continuous (Box) actions only")
+            raise ValueError(f"{type(self).__name__} supports continuous (Box) actions only")
         self.action_dim = int(np.prod(action_space.shape))
         self.updates = 0
         self._behavior_phase: str | None = None
@@ -136,15 +139,19 @@ class DreamerAgent(Agent):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(seed))
             self.wm = self.build_world_model().to(self.device)
-            names = cfg["streams"] if cfg["streams"] is not None else self.default_streams
+            names = cfg["streams"] if cfg["streams"] is not None else self.stream_names()
             self.streams = nn.ModuleList([self.build_stream(n) for n in names]).to(self.device)
-            self.behavior = Behavior(self.wm.dynamics.feat_dim, self.action_dim,
-                                     ["extr"] + [s.name for s in self.streams],
-                                     cfg).to(self.device)
+            self.behavior = self.behavior_class(self.wm.dynamics.feat_dim, self.action_dim,
+                                                ["extr"] + [s.name for s in self.streams],
+                                                cfg).to(self.device)
         self.wm_opt = self._make_wm_opt()
         self._share_generator()
 
     # -- construction hooks (DreamSAC overrides these) ----------------------------------
+    def stream_names(self) -> tuple[str, ...]:
+        """Intrinsic streams when ``config["streams"]`` is None."""
+        return self.default_streams
+
     def build_world_model(self) -> WorldModel:
         """The world model; override to pass another ``dynamics``/``encoder``/``extra_losses``."""
         return WorldModel(self.image_shape, self.action_dim, self.cfg)

@@ -98,8 +98,6 @@ BUDGETS: dict[str, str] = {"smoke": "tiny", "cpu": "small", "paper": "paper"}
 
 #: what the evaluator's replay reads (kept as given, whatever the preset)
 DATA_KEYS = ("batch_size", "seq_len", "train_ratio")
-#: model-size keys a preset sets
-SIZE_KEYS = tuple(k for k in PRESETS["small"] if k not in DATA_KEYS)
 
 
 def _evaluator_keys() -> set[str]:
@@ -112,8 +110,11 @@ def _evaluator_keys() -> set[str]:
     return keys | set(FIELDS)
 
 
-def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None = None
-                   ) -> dict[str, Any]:
+def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None = None, *,
+                   defaults: Mapping[str, Any] | None = None,
+                   presets: Mapping[str, Mapping[str, Any]] | None = None,
+                   budgets: Mapping[str, str] | None = None,
+                   label: str = "DreamerV3") -> dict[str, Any]:
     """DEFAULTS ← preset (the config's, else the budget's) ← the config's own keys.
 
     The evaluator hands the agent the job's whole config (its budget fields merged with
@@ -128,23 +129,26 @@ def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None =
     ``defaults_preset``); a size value still equal to the marked preset's is taken from
     the requested preset instead, one that differs was set on purpose and is kept.
     """
+    defaults = DEFAULTS if defaults is None else defaults
+    presets = PRESETS if presets is None else presets
+    budgets = BUDGETS if budgets is None else budgets
     config = dict(config or {})
     budget = budget or config.get("budget")
-    unknown = sorted(set(config) - set(DEFAULTS) - _evaluator_keys())
+    unknown = sorted(set(config) - set(defaults) - _evaluator_keys())
     if unknown:
-        raise ValueError(f"unknown DreamerV3 config keys: {unknown}")
-    if budget is not None and budget not in BUDGETS:
-        raise ValueError(f"unknown budget {budget!r}; expected one of {sorted(BUDGETS)}")
-    preset = config.get("preset") or BUDGETS.get(budget or "", DEFAULTS["preset"])
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
+        raise ValueError(f"unknown {label} config keys: {unknown}")
+    if budget is not None and budget not in budgets:
+        raise ValueError(f"unknown budget {budget!r}; expected one of {sorted(budgets)}")
+    preset = config.get("preset") or budgets.get(budget or "", defaults["preset"])
+    if preset not in presets:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(presets)}")
     origin = config.get("defaults_preset")
-    if origin in PRESETS and origin != preset:
-        for key in SIZE_KEYS:
-            if key in config and config[key] == PRESETS[origin][key]:
+    if origin in presets and origin != preset:
+        for key in presets[preset]:
+            if key not in DATA_KEYS and key in config and config[key] == presets[origin][key]:
                 del config[key]
-    out = dict(DEFAULTS)
-    out.update(PRESETS[preset])
+    out = dict(defaults)
+    out.update(presets[preset])
     out.update(config)
     out["preset"] = preset
     out["defaults_preset"] = preset

@@ -16,7 +16,6 @@ import math
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 __all__ = ["init_weights", "MLP", "ConvEncoder", "ConvDecoder", "ChannelNorm", "adam"]
 

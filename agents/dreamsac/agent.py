@@ -32,15 +32,14 @@ from typing import Any, Mapping
 import gymnasium as gym
 import numpy as np
 import torch
-import torch.nn as nn
 
-from agents.dreamer.agent import DreamerAgent, _image_shape
+from agents.dreamer.agent import DreamerAgent
 from agents.dreamer.streams import Imagined, RewardStream
 from agents.dreamer.world_model import WorldModel
-from ood_suite.evaluator.agent import EXPLORE, PRETRAIN, Agent
+from ood_suite.evaluator.agent import EXPLORE, PRETRAIN
 
 from .behavior import DreamSACBehavior
-from .config import BUDGETS, EXPLORATION, resolve_config
+from .config import EXPLORATION, resolve_config
 from .exploration import AnnealedSymmetry, anneal_weight, scaled_t_anneal
 from .world_model import SlotDecoder, SlotHamiltonianDynamics, ViewpointLoss, make_trunk
 
@@ -59,44 +58,17 @@ class DreamSAC(DreamerAgent):
     name = "dreamsac"
     version = "1"
 
-    @classmethod
-    def default_config(cls, budget: str) -> dict[str, Any]:
-        if budget not in BUDGETS:
-            raise ValueError(f"unknown budget {budget!r}; expected one of {sorted(BUDGETS)}")
-        return resolve_config(None, budget)
+    behavior_class = DreamSACBehavior
+    resolve_config = staticmethod(resolve_config)
 
     def __init__(self, observation_space: gym.Space, action_space: gym.spaces.Box,
                  config: Mapping[str, Any] | None = None, seed: int = 0):
-        # the backbone's constructor, with DreamSAC's config and behaviour learner
-        cfg = resolve_config(config)
-        Agent.__init__(self, observation_space, action_space, cfg, seed)
-        self.cfg = cfg
-        if cfg["threads"]:
-            torch.set_num_threads(int(cfg["threads"]))
-        dev = cfg["device"]
-        if dev == "auto":
-            dev = "cuda" if torch.cuda.is_available() else "cpu"
-        self.device = torch.device(dev)
-        self.image_shape = _image_shape(observation_space)
-        if not isinstance(action_space, gym.spaces.Box):
-            raise ValueError("DreamSAC supports continuous (Box) actions only")
-        self.action_dim = int(np.prod(action_space.shape))
-        self.updates = 0
+        super().__init__(observation_space, action_space, config, seed)
         self.env_steps = 0                   # reward-free env steps seen (t of Eq. 18)
-        self.t_anneal = cfg["t_anneal"]
-        self._behavior_phase: str | None = None
-        self.generator = torch.Generator(device=self.device)
-        self.generator.manual_seed(int(seed))
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(int(seed))
-            self.wm = self.build_world_model().to(self.device)
-            names = cfg["streams"] if cfg["streams"] is not None else EXPLORATION[cfg["exploration"]]
-            self.streams = nn.ModuleList([self.build_stream(n) for n in names]).to(self.device)
-            self.behavior = DreamSACBehavior(self.wm.dynamics.feat_dim, self.action_dim,
-                                             ["extr"] + [s.name for s in self.streams],
-                                             cfg).to(self.device)
-        self.wm_opt = self._make_wm_opt()
-        self._share_generator()
+        self.t_anneal = self.cfg["t_anneal"]
+
+    def stream_names(self) -> tuple[str, ...]:
+        return EXPLORATION[self.cfg["exploration"]]
 
     # -- construction --------------------------------------------------------------------
     def build_world_model(self) -> WorldModel:

@@ -65,32 +65,13 @@ _PAPER.update({"resnet_width": 64, "resnet_stages": 2, "slot_in": 128, "num_slot
                "ac_layers": 4, "vr_frames": 50})
 PRESETS: dict[str, dict[str, Any]] = {"tiny": _TINY, "small": _SMALL, "paper": _PAPER}
 BUDGETS = dict(base.BUDGETS)
-SIZE_KEYS = tuple(k for k in PRESETS["small"] if k not in base.DATA_KEYS)
 
 
 def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None = None
                    ) -> dict[str, Any]:
-    """DEFAULTS ← preset ← the config's keys (the backbone's rules, DreamSAC's keys)."""
-    config = dict(config or {})
-    budget = budget or config.get("budget")
-    unknown = sorted(set(config) - set(DEFAULTS) - base._evaluator_keys())
-    if unknown:
-        raise ValueError(f"unknown DreamSAC config keys: {unknown}")
-    if budget is not None and budget not in BUDGETS:
-        raise ValueError(f"unknown budget {budget!r}; expected one of {sorted(BUDGETS)}")
-    preset = config.get("preset") or BUDGETS.get(budget or "", DEFAULTS["preset"])
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
-    origin = config.get("defaults_preset")
-    if origin in PRESETS and origin != preset:
-        for key in SIZE_KEYS:
-            if key in config and config[key] == PRESETS[origin][key]:
-                del config[key]
-    out = dict(DEFAULTS)
-    out.update(PRESETS[preset])
-    out.update(config)
-    out["preset"] = preset
-    out["defaults_preset"] = preset
+    """DEFAULTS ← preset ← the config's keys: the backbone's rules over DreamSAC's keys."""
+    out = base.resolve_config(config, budget, defaults=DEFAULTS, presets=PRESETS,
+                              budgets=BUDGETS, label="DreamSAC")
     if out["exploration"] not in EXPLORATION:
         raise ValueError(f"unknown exploration {out['exploration']!r}; "
                          f"expected one of {sorted(EXPLORATION)}")
