@@ -21,7 +21,7 @@ test: install
 
 demo: install
 	$(BIN)/ood-suite list
-	$(BIN)/ood-eval --agent random --env OOD/ReacherHard-Train-v0 OOD/ReacherHard-UnseenView-v0 --budget smoke --seeds 0 1
+	$(BIN)/ood-eval --agent dreamsac random --env OOD/ReacherHard-Train-v0 OOD/ReacherHard-UnseenView-v0 --budget smoke --seeds 0 1
 	$(BIN)/ood-eval results
 
 .PHONY: install test demo
