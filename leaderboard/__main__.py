@@ -77,6 +77,9 @@ def run_table(name: str, ctx, *, run: bool, backend_factory=None, executor=None,
             miss = grid.missing_jobs(resolved, ctx.store)
             c = {"jobs": len(jobs), "ran": 0, "skipped": len(jobs) - len(miss), "failed": 0}
         counts.update(jobs=c["jobs"], ran=c["ran"], skipped=c["skipped"], failed=c["failed"])
+        rows = [ctx.store.get(j.key) for j in grid.all_jobs(resolved)]
+        counts["stored_wall_s"] = sum(r["wall_s"] or 0.0 for r in rows
+                                      if r is not None and r["status"] == "done")
     meas = []
     if hasattr(mod, "measurements"):
         meas = mod.measurements(ctx, resolved) if name == "table10" else mod.measurements(ctx)
@@ -123,7 +126,7 @@ def banner(budget: str, tasks, seeds, render_only=()) -> str:
                      f"'missing (not run yet)').")
     lines.append(f"> Seeds: {', '.join(map(str, seeds))}. Intervals: 95 % stratified "
                  f"bootstrap (rliable). Missing cells read '— missing (why)', never 0.")
-    return "\n".join(lines) + "\n"
+    return "\n>\n".join(lines) + "\n"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -139,7 +142,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from ood_suite.evaluator import budgets, protocols as P
     from ood_suite.evaluator.checkpoint import FileLock
     from ood_suite.evaluator.store import ResultsStore, StoreError
-    from leaderboard import grid, stats
+    from leaderboard import grid, stats, render as R
     from leaderboard.common import Context
     if a.budget not in budgets.BUDGETS:
         print(f"leaderboard: unknown budget {a.budget!r}; available: "
@@ -185,7 +188,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             line = (f"{n}: {c['jobs']} jobs ({c['ran']} run now, {c['skipped']} already done, "
                     f"{c['failed']} failed, {c['unavailable_cells']} cells unavailable), "
                     f"{c['measurements']} measurements ({c['measured']} run now); "
-                    f"{time.time() - t:.0f} s")
+                    f"{time.time() - t:.0f} s now; stored wall time of its done jobs "
+                    f"{c.get('stored_wall_s', 0.0):.0f} s; cells shown missing: "
+                    f"{out.markdown.count('| ' + R.MISSING)}")
             print(f"leaderboard: {line} -> {md_path}", file=sys.stderr, flush=True)
             outs.append(out)
             log.append(line)
@@ -217,7 +222,10 @@ def write_leaderboard(path: str, outs, a, seeds, log, wall_s: float, argv) -> No
              "--backend ray --ray-address auto", "```", "",
              "A rerun runs only the jobs not yet done in `--results` (evaluator jobs and "
              "measurement jobs alike); `--no-run` renders from what is stored.", "",
-             "## This run", ""]
+             "## This run", "",
+             "Per table: its jobs, how many this invocation ran and how many were already "
+             "done (skipped), and the stored wall time of its done jobs (what computing "
+             "them took, summed over jobs; shared jobs count in every table using them).", ""]
     parts += [f"- {line}" for line in log]
     parts += [f"- total wall time of this invocation: {wall_s:.0f} s", ""]
     for out in outs:

@@ -34,15 +34,21 @@ def fmt_num(v: float | None, digits: int = 1) -> str:
     return f"{v:.{digits}f}"
 
 
-def fmt_est(est: Estimate | None, digits: int = 1, missing_reason: str | None = None,
+def fmt_est(est: Estimate | None, digits: int | str = 1, missing_reason: str | None = None,
             expected_n: int | None = None) -> str:
-    """``mean [lo, hi] (n=k)``; ``— missing (why)`` when there is no value."""
+    """``mean [lo, hi] (n=k)``; ``— missing (why)`` when there is no value.
+
+    ``digits``: decimals, or a format spec such as ``".3g"`` (small measured values)."""
+    if isinstance(digits, str):
+        spec = digits
+    else:
+        spec = f".{digits}f"
     if est is None:
         return MISSING + (f" ({missing_reason})" if missing_reason else "")
     n = f"n={est.n}" + (f" of {expected_n}" if expected_n and est.n < expected_n else "")
     if est.lo is None:
-        return f"{est.mean:.{digits}f} (no CI, {n})"
-    return f"{est.mean:.{digits}f} [{est.lo:.{digits}f}, {est.hi:.{digits}f}] ({n})"
+        return f"{est.mean:{spec}} (no CI, {n})"
+    return f"{est.mean:{spec}} [{est.lo:{spec}}, {est.hi:{spec}}] ({n})"
 
 
 def fmt_paper(entry: Mapping[str, Any] | None, digits: int | None = None) -> str:

@@ -170,7 +170,7 @@ def render(ctx: Context, resolved, measurements_: list[Measurement]) -> R.TableO
         line = [mlab + " (↓)"]
         for ilab, i in INTEGRATORS:
             est = S.cell_estimate(vals[(m, i)], reps=ctx.reps)
-            line.append(R.fmt_est(est, 3, missing_reason=reason, expected_n=len(ctx.seeds)))
+            line.append(R.fmt_est(est, ".3g", missing_reason=reason, expected_n=len(ctx.seeds)))
             e = paper_lookup(NAME, row=mlab, col=ilab)
             line.append(R.fmt_paper(e))
             labels.append(f"{mlab} {ilab}")
