@@ -21,20 +21,12 @@ from agents.dreamer.behavior import ReturnNormalizer, lambda_return
 from agents.dreamer.config import PRESETS, resolve_config
 from agents.dreamer.dists import OneHotDist, TwoHot, categorical_kl, symexp, symlog
 from agents.dreamer.rssm import RSSM
-from agents.dreamer.world_model import WorldModel, preprocess
+from agents.dreamer.world_model import WorldModel
 from ood_suite.evaluator.agent import ADAPT_A, ADAPT_B, EVALUATE, PRETRAIN, SCRATCH
 
 OBS = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
 ACT = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
 ALL_AGENTS = [DreamerV3, DreamerV3RND, DreamerV3ICM, DreamerV3P2E]
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def synthetic_batch(b: int = 2, t: int = 8, seed: int = 0, reward: bool = True) -> dict:

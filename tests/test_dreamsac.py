@@ -27,14 +27,6 @@ OBS = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
 ACT = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def batch(b: int = 2, t: int = 8, seed: int = 0, reward: bool = True) -> dict:
     rng = np.random.default_rng(seed)
     obs = np.zeros((b, t, 64, 64, 3), np.uint8)

@@ -19,14 +19,6 @@ from ood_suite.evaluator.agent import ADAPT_A, PRETRAIN, SCRATCH
 from test_dreamer import ACT, OBS, synthetic_batch
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def tiny_cfg(**over):
     return resolve_config({"preset": "tiny", **over})
 

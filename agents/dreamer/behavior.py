@@ -128,16 +128,25 @@ class Behavior(nn.Module):
     def reset(self, streams: list[str] | None = None) -> None:
         """(Re-)initialise the actor, the critics, the normalisers and their optimisers."""
         cfg = self.cfg
-        self.actor = Actor(self.feat_dim, self.action_dim, cfg["units"], cfg["layers"],
-                           cfg["actor_min_std"], cfg["actor_max_std"])
-        self.critics = nn.ModuleDict({k: Critic(self.feat_dim, cfg["units"], cfg["layers"],
-                                                cfg["bins"]) for k in self.streams})
+        self.actor = self.build_actor()
+        self.critics = nn.ModuleDict({k: self.build_critic() for k in self.streams})
         self.retnorms = nn.ModuleDict({k: ReturnNormalizer(cfg["retnorm_decay"],
                                                            cfg["retnorm_floor"])
                                        for k in self.streams})
         self.actor_opt = adam(self.actor.parameters(), cfg["lr_actor_critic"], cfg["eps_ac"])
         critic_params = [p for c in self.critics.values() for p in c.net.parameters()]
         self.critic_opt = adam(critic_params, cfg["lr_actor_critic"], cfg["eps_ac"])
+
+    def build_actor(self) -> nn.Module:
+        """The policy network (a variant plugs its own)."""
+        cfg = self.cfg
+        return Actor(self.feat_dim, self.action_dim, cfg["units"], cfg["layers"],
+                     cfg["actor_min_std"], cfg["actor_max_std"])
+
+    def build_critic(self) -> "Critic":
+        """One stream's critic (a variant plugs its own)."""
+        cfg = self.cfg
+        return Critic(self.feat_dim, cfg["units"], cfg["layers"], cfg["bins"])
 
     def act(self, feat: torch.Tensor, explore: bool) -> torch.Tensor:
         dist = self.actor(feat)

@@ -17,7 +17,6 @@ import torch
 import torch.nn as nn
 
 from agents.dreamer.behavior import Behavior, Critic
-from agents.dreamer.nets import adam
 
 __all__ = ["elu_mlp", "TanhNormal", "TanhActor", "EluCritic", "DreamSACBehavior"]
 
@@ -81,17 +80,13 @@ class EluCritic(Critic):
 
 
 class DreamSACBehavior(Behavior):
-    def reset(self, streams: list[str] | None = None) -> None:
+    """The backbone's behaviour learner with §7.2.4's tanh-Gaussian actor and ELU critics."""
+
+    def build_actor(self) -> nn.Module:
         cfg = self.cfg
-        u, n = cfg["ac_units"], cfg["ac_layers"]
-        self.actor = TanhActor(self.feat_dim, self.action_dim, u, n, cfg["actor_min_std"],
-                               cfg["actor_max_std"])
-        self.critics = nn.ModuleDict({k: EluCritic(self.feat_dim, u, n, cfg["bins"])
-                                      for k in self.streams})
-        from agents.dreamer.behavior import ReturnNormalizer
-        self.retnorms = nn.ModuleDict({k: ReturnNormalizer(cfg["retnorm_decay"],
-                                                           cfg["retnorm_floor"])
-                                       for k in self.streams})
-        self.actor_opt = adam(self.actor.parameters(), cfg["lr_actor_critic"], cfg["eps_ac"])
-        critic_params = [p for c in self.critics.values() for p in c.net.parameters()]
-        self.critic_opt = adam(critic_params, cfg["lr_actor_critic"], cfg["eps_ac"])
+        return TanhActor(self.feat_dim, self.action_dim, cfg["ac_units"], cfg["ac_layers"],
+                         cfg["actor_min_std"], cfg["actor_max_std"])
+
+    def build_critic(self) -> Critic:
+        cfg = self.cfg
+        return EluCritic(self.feat_dim, cfg["ac_units"], cfg["ac_layers"], cfg["bins"])
