@@ -320,8 +320,10 @@ def test_separable_leapfrog_reuses_the_last_gradient():
             qq, pp = leapfrog_step(H, g, qq, pp, acts[t])
     assert c2.n == 2 * 5
     assert torch.allclose(qs[-1], qq, atol=1e-5) and torch.allclose(ps[-1], pp, atol=1e-5)
-    q1, p1, dv = separable_leapfrog_step(H, g, q, p, acts[0])
-    assert torch.allclose(dv, torch.autograd.grad(H.potential(q1.requires_grad_()).sum(), q1)[0])
+    q1, p1, cache = separable_leapfrog_step(H, g, q, p, acts[0])
+    assert torch.allclose(cache.dVdq,
+                          torch.autograd.grad(H.potential(q1.requires_grad_()).sum(), q1)[0])
+    assert torch.allclose(cache.G, g(q1))
 
     Hg = InvariantHamiltonian(layers=2)
     for name, per_step in (("leapfrog", 3), ("euler", 1), ("symplectic_euler", 2)):

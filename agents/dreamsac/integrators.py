@@ -35,7 +35,7 @@ Conventions
 from __future__ import annotations
 
 import contextlib
-from typing import Callable, Iterator, Optional
+from typing import Callable, Iterator, NamedTuple, Optional
 
 import torch
 from torch import Tensor
@@ -46,6 +46,7 @@ InputMatrixFn = Callable[[Tensor], Tensor]
 __all__ = [
     "Separable", "is_separable", "count_grad_evals",
     "euler_step", "symplectic_euler_step", "leapfrog_step", "separable_leapfrog_step",
+    "LeapfrogCache",
     "INTEGRATORS", "get_integrator", "rollout", "energy_std",
 ]
 
@@ -157,11 +158,13 @@ def _dH_both(H, q: Tensor, p: Tensor, create_graph: bool) -> tuple[Tensor, Tenso
             torch.zeros_like(pi) if dp is None else dp)
 
 
-def _force(g: Optional[InputMatrixFn], q: Tensor, a: Optional[Tensor]) -> Optional[Tensor]:
-    """F = g(q) a with g(q): q.shape + (A,), a: batch + (A,); None when there is no control."""
+def _force(g: Optional[InputMatrixFn], q: Tensor, a: Optional[Tensor],
+           G: Optional[Tensor] = None) -> Optional[Tensor]:
+    """F = g(q) a with g(q): q.shape + (A,), a: batch + (A,); None when there is no control.
+    ``G`` is g(q) when it is already known."""
     if g is None or a is None:
         return None
-    G = g(q).float()
+    G = (g(q) if G is None else G).float()
     n_batch = a.dim() - 1
     a = a.reshape(a.shape[:-1] + (1,) * (q.dim() - n_batch) + a.shape[-1:])
     return (G * a).sum(-1)
@@ -206,26 +209,36 @@ def symplectic_euler_step(H: HamiltonianFn, g: Optional[InputMatrixFn], q: Tenso
     return q1, p1
 
 
+class LeapfrogCache(NamedTuple):
+    """What a separable leapfrog step knows at its end point q_{t+1}, for the next step."""
+    dVdq: Tensor                    # ∂V/∂q at q_{t+1}
+    G: Optional[Tensor] = None      # g(q_{t+1}), the input matrix (None without control)
+
+
 def separable_leapfrog_step(H, g: Optional[InputMatrixFn], q: Tensor, p: Tensor,
                             a: Optional[Tensor] = None, dt: float = 0.1,
-                            create_graph: bool = False, dVdq: Optional[Tensor] = None
-                            ) -> tuple[Tensor, Tensor, Tensor]:
-    """Leapfrog (Eqs. 12-14) for H = T(p) + V(q), reusing the last ∂V/∂q.
+                            create_graph: bool = False,
+                            cache: Optional[LeapfrogCache] = None
+                            ) -> tuple[Tensor, Tensor, LeapfrogCache]:
+    """Leapfrog (Eqs. 12-14) for H = T(p) + V(q), reusing what is known at q.
 
-    ``dVdq`` is ∂V/∂q at ``q`` (the third value returned by the previous step). Returns
-    ``(q_next, p_next, dVdq_next)``. With the cache, one derivative evaluation of V per step
-    (plus the kinetic one, analytic if H has ``kinetic_grad``).
+    ``cache`` is the third value returned by the previous step. Returns ``(q_next, p_next, cache_next)``. With the cache, one derivative
+    evaluation of V per step (plus the kinetic one, analytic if H has ``kinetic_grad``),
+    and one of g: both half-kicks at q_{t+1} (the end of this step and the start of the
+    next) use the same g(q_{t+1}).
     """
     if not is_separable(H):
         raise TypeError("separable_leapfrog_step needs H with .kinetic(p) and .potential(q)")
     q, p, a = _f32(q), _f32(p), _f32(a)
     with _no_autocast(q):
-        f0 = _dH_dq(H, q, p, create_graph) if dVdq is None else dVdq.float()
-        p_half = _kick(p, 0.5 * dt, f0, _force(g, q, a))                        # Eq. 12
+        f0 = _dH_dq(H, q, p, create_graph) if cache is None else cache.dVdq.float()
+        G0 = None if cache is None else cache.G
+        p_half = _kick(p, 0.5 * dt, f0, _force(g, q, a, G0))                    # Eq. 12
         q1 = q + dt * _dH_dp(H, q, p_half, create_graph)                        # Eq. 13
         f1 = _dH_dq(H, q1, p_half, create_graph)
-        p1 = _kick(p_half, 0.5 * dt, f1, _force(g, q1, a))                      # Eq. 14
-    return q1, p1, f1
+        G1 = None if g is None or a is None else g(q1)
+        p1 = _kick(p_half, 0.5 * dt, f1, _force(g, q1, a, G1))                  # Eq. 14
+    return q1, p1, LeapfrogCache(f1, G1)
 
 
 def leapfrog_step(H: HamiltonianFn, g: Optional[InputMatrixFn], q: Tensor, p: Tensor,

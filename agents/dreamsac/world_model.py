@@ -216,24 +216,32 @@ class SlotHamiltonianDynamics(nn.Module):
 
     def img_step(self, state: State, action: torch.Tensor, integrator: str | None = None
                  ) -> State:
-        """One imagined step. With a separable H and leapfrog, ∂V/∂q at the new q is carried
-        in the state (``dVdq``) and reused by the next step: one derivative per step."""
+        """One imagined step. With a separable H and leapfrog, what is known at the new q
+        (∂V/∂q, g_phi's hidden layers) is carried in the state (``leapfrog``) and reused
+        by the next step: one derivative of V and one g_phi per step.
+
+        Without ``imag_noise`` the step is deterministic, so its ``std`` is 0 (the prior's
+        std head is not evaluated)."""
         deter = self._recur(state, action)
         integrator = integrator or self.imag_integrator
         extra = {}
         if integrator == "leapfrog" and self.ham.separable:
             z = state["z"]
-            q1, p1, dvdq = _int.separable_leapfrog_step(
+            q1, p1, cache = _int.separable_leapfrog_step(
                 self.ham.H, self.ham.g, z[..., :self.d], z[..., self.d:], action, self.ham.dt,
-                create_graph=False, dVdq=state.get("dVdq"))
+                create_graph=False, cache=state.get("leapfrog"))
             mean = torch.cat([q1, p1], -1)
-            std = self._std(self.prior_std(mean))
-            extra["dVdq"] = dvdq
+            if not self.imag_noise:       # the cache holds only at the integrated point
+                extra["leapfrog"] = cache
         else:
-            mean, std = self.prior_from(state["z"], action, integrator, create_graph=False)
-        z = self._sample(mean, std, self.imag_noise)
+            q, p = state["z"][..., :self.d], state["z"][..., self.d:]
+            q1, p1 = self.ham.step(q, p, action, integrator=integrator, create_graph=False)
+            mean = torch.cat([q1, p1], -1)
         if self.imag_noise:
-            extra.pop("dVdq", None)       # the cache holds only at the integrated point
+            std = self._std(self.prior_std(mean))
+            z = self._sample(mean, std, True)
+        else:
+            z, std = mean, torch.zeros_like(mean)
         return {"deter": deter, "z": z, "mean": mean, "std": std, "slots": state["slots"],
                 **extra}
 
@@ -261,6 +269,9 @@ class SlotDecoder(nn.Module):
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
         x = F.elu(self.inp(feat)).reshape(-1, self.top, 4, 4)
+        # channels-last, like the backbone's decoder: oneDNN's fast path on CPU (measured
+        # 2-3x on the last layer's backward), and the NHWC output is then free
+        x = x.contiguous(memory_format=torch.channels_last)
         return self.net(x).permute(0, 2, 3, 1)
 
 
