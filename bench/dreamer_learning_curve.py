@@ -19,6 +19,8 @@ same command is given again.
     python bench/dreamer_learning_curve.py --set scratch_steps=3000 eval_episodes=2 \\
         --tag shakedown                                          # minutes: pipeline check
     python bench/dreamer_learning_curve.py --plot-only           # redraw from stored runs
+    python bench/dreamer_learning_curve.py --progress            # a run still going: its
+                                                                 # training episodes so far
 
 Writes bench/results/dreamer_learning_curve[_TAG].png and .json.
 """
@@ -98,6 +100,8 @@ def plot(points, ours: dict, rand: dict, env: str, budget: str, out_png: str,
         ax.plot(x[k - 1:], smooth, color="tab:blue", lw=2, label=f"running mean ({k} episodes)")
     end = points[-1][0] if points else 1
     for row, colour, name in ((ours, "tab:blue", "DreamerV3"), (rand, "tab:red", "random")):
+        if row is None:        # in progress: no final evaluation yet
+            continue
         m = row["metrics"]
         ax.errorbar([end], [m["return_mean"]], yerr=[m["return_std"]], fmt="D",
                     color=colour, capsize=4,
@@ -115,6 +119,35 @@ def plot(points, ours: dict, rand: dict, env: str, budget: str, out_png: str,
     plt.close(fig)
 
 
+def progress(ours_job, rand_job, a, results: str, tag: str) -> int:
+    """The curve of a run not finished: training episodes so far against random's
+    evaluation (``..._progress.png/.json``; the final evaluation is not drawn)."""
+    rand = stored_row(rand_job, results)
+    points = training_curve(ours_job, a.runs_dir)
+    if not points:
+        raise SystemExit("no training episode logged yet")
+    budget = ours_job.config["scratch_steps"]
+    recs = [json.loads(line) for line in open(os.path.join(
+        a.runs_dir, "jobs", ours_job.dirname, "metrics.jsonl"))]
+    last = [r for r in recs if r.get("phase") == "scratch"][-1]
+    out = os.path.join(HERE, "results", f"dreamer_learning_curve{tag}_progress")
+    meta = (f"IN PROGRESS: {last['env_steps']} of {budget} env steps, {last['updates']} "
+            f"updates; no final evaluation yet; overrides: {' '.join(a.set) or 'none'}")
+    plot(points, None, rand, a.env, a.budget, out + ".png", meta)
+    returns = [r for _, r in points]
+    summary = {"env": a.env, "budget": a.budget, "overrides": a.set, "in_progress": True,
+               "env_steps": last["env_steps"], "budget_env_steps": budget,
+               "updates": last["updates"], "random_eval": {k: rand["metrics"][k] for k in (
+                   "return_mean", "return_std", "returns")},
+               "last10_training_return_mean": float(np.mean(returns[-10:])),
+               "training_curve": points}
+    with open(out + ".json", "w") as f:
+        json.dump(summary, f, indent=1)
+    print(json.dumps({k: v for k, v in summary.items() if k != "training_curve"}, indent=1))
+    print(f"wrote {out}.png and {out}.json")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="OOD/WalkerWalk-Train-v0")
@@ -127,6 +160,9 @@ def main(argv=None) -> int:
                                                       "dreamer_curve"),
                    help="results store, checkpoints and replay (git-ignored runs/)")
     p.add_argument("--plot-only", action="store_true")
+    p.add_argument("--progress", action="store_true",
+                   help="plot the training episodes logged so far (the job may be running "
+                        "or interrupted); runs nothing")
     a = p.parse_args(argv)
     os.makedirs(a.runs_dir, exist_ok=True)
     results = os.path.join(a.runs_dir, "results.sqlite")
@@ -136,6 +172,9 @@ def main(argv=None) -> int:
     rand_set = keep + ["scratch_steps=0"]
     rand_job = job_of("random", a.env, a.budget, rand_set, a.seed)
     t0 = time.time()
+    tag = f"_{a.tag}" if a.tag else ""
+    if a.progress:
+        return progress(ours_job, rand_job, a, results, tag)
     if not a.plot_only:
         run("random", a.env, a.budget, rand_set, a.seed, results, a.runs_dir)
         run("oracle", a.env, a.budget, a.set, a.seed, results, a.runs_dir)
@@ -158,7 +197,6 @@ def main(argv=None) -> int:
     }
     gap = summary["dreamerv3_eval"]["return_mean"] - summary["random_eval"]["return_mean"]
     summary["dreamerv3_minus_random"] = gap
-    tag = f"_{a.tag}" if a.tag else ""
     out = os.path.join(HERE, "results", f"dreamer_learning_curve{tag}")
     meta = (f"{scratch['env_steps']} env steps, {scratch['updates']} updates, "
             f"{scratch['wall_s'] / 3600:.2f} h; overrides: {' '.join(a.set) or 'none'}")

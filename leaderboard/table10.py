@@ -41,7 +41,9 @@ HOOK = "integrator_report"
 
 
 def cells(ctx: Context) -> list[Cell]:
-    return [Cell("model", "pretrained", AGENT, ENV, "zeroshot-a")]
+    # the reward-free pretrained model: adaptation A would not change the world model
+    # (it freezes p_phi and q_phi), so the job stops after pretraining
+    return [Cell("model", "pretrained", AGENT, ENV, "zeroshot-a", (("adapt_steps", 0),))]
 
 
 def _blocked(rc, ctx: Context, job) -> str | None:
@@ -111,17 +113,21 @@ def measure(config: Mapping[str, Any]) -> dict[str, Any]:
     out = {}
     report = (getattr(agent, HOOK) if hasattr(agent, HOOK)
               else lambda f, a, **kw: integrator_report(agent, f, a, **kw))
+    curves = {}
     for integ in config["integrators"]:
-        mse = report(*rolls["random"], integrator=integ, horizon=h)["mse"]
-        sig = report(*rolls["zero"], integrator=integ, horizon=h)["sigma_h"]
-        out[integ] = {"mse": float(mse), "sigma_h": float(sig)}
-    return {"checkpoint": os.path.basename(found[0]), **out}
+        rand = report(*rolls["random"], integrator=integ, horizon=h)
+        zero = report(*rolls["zero"], integrator=integ, horizon=h)
+        out[integ] = {"mse": float(rand["mse"]), "sigma_h": float(zero["sigma_h"])}
+        if "energy" in rand and "energy" in zero:     # Figure 3b: the first rollout of each
+            curves[integ] = {"zero": zero["energy"], "random": rand["energy"]}
+    return {"checkpoint": os.path.basename(found[0]), **out, "energy_curves": curves}
 
 
 def integrator_report(agent, frames, actions, *, integrator: str, horizon: int
                       ) -> dict[str, float]:
     """Open-loop prediction MSE over ``horizon`` steps from the first frame's posterior,
-    and σ_H (std over time of H_φ along the rollout, mean over rollouts)."""
+    σ_H (std over time of H_φ along the rollout, mean over rollouts) and ``energy``, H_φ
+    along the first rollout (``horizon + 1`` values, for Figure 3b)."""
     import numpy as np
     import torch
     wm = agent.wm
@@ -130,10 +136,12 @@ def integrator_report(agent, frames, actions, *, integrator: str, horizon: int
     act = torch.as_tensor(np.asarray(actions), dtype=torch.float32, device=dev)
     n = img.shape[0]
     with torch.enable_grad():   # the integrators differentiate H_phi
-        embed = wm.embed(img[:, :1]).detach()
-        post, _ = wm.dynamics.observe(embed, torch.zeros_like(act[:, :1]),
-                                      torch.ones(n, 1, dtype=torch.bool, device=dev))
-        state = {k: v[:, 0].detach() for k, v in post.items()}
+        embed = wm.embed(img[:, 0]).detach()
+        # the posterior mean, not a sample: every integrator starts from the same state
+        state = wm.dynamics.obs_step(wm.dynamics.initial(n), torch.zeros_like(act[:, 0]),
+                                     embed, torch.ones(n, dtype=torch.bool, device=dev),
+                                     sample=False)
+        state = {k: v.detach() for k, v in state.items()}
         errs, energies = [], [wm.dynamics.energy(state).detach().reshape(n)]
         for t in range(horizon):
             state = wm.dynamics.img_step(state, act[:, t], integrator)
@@ -142,12 +150,13 @@ def integrator_report(agent, frames, actions, *, integrator: str, horizon: int
             errs.append(((pred - img[:, t + 1]) ** 2).mean().item())
             energies.append(wm.dynamics.energy(state).detach().reshape(n))
     e = torch.stack(energies, 1)
-    return {"mse": float(np.mean(errs)), "sigma_h": float(e.std(1).mean().item())}
+    return {"mse": float(np.mean(errs)), "sigma_h": float(e.std(1).mean().item()),
+            "energy": [float(v) for v in e[0]]}
 
 
 def render(ctx: Context, resolved, measurements_: list[Measurement]) -> R.TableOutput:
     vals: dict = {(m, i): [] for _, m in METRICS for _, i in INTEGRATORS}
-    reasons = []
+    reasons, curves = [], {}
     for meas in measurements_:
         why = meas.unavailable()
         row = None if why else ctx.mstore.get(meas.key)
@@ -161,6 +170,8 @@ def render(ctx: Context, resolved, measurements_: list[Measurement]) -> R.TableO
             for _, i in INTEGRATORS:
                 for _, m in METRICS:
                     vals[(m, i)].append(row["result"][i][m])
+            if not curves and row["result"].get("energy_curves"):
+                curves = {"seed": meas.seed, "by_integrator": row["result"]["energy_curves"]}
     reason = "; ".join(sorted(set(reasons))) or None
     headers = ["metric"]
     for lab, _ in INTEGRATORS:
@@ -181,6 +192,31 @@ def render(ctx: Context, resolved, measurements_: list[Measurement]) -> R.TableO
              f"(`{ENV}`, zeroshot-a), {EPISODES.get(ctx.budget, 2)} rollouts of H = "
              f"{HORIZON} steps per measurement; interval over models."]
     md = R.header(TITLE, ctx.budget, ctx.seeds, extra) + "\n" + R.markdown_table(headers, body)
-    fig = R.bar_figure(ctx.fig(f"{NAME}.png"), f"{TITLE} (budget {ctx.budget})", labels,
-                       ours, paper, ylabel="value (lower is better)")
-    return R.TableOutput(NAME, md + "\n", [fig], {"reason": reason})
+    figs = [R.bar_figure(ctx.fig(f"{NAME}.png"), f"{TITLE} (budget {ctx.budget})", labels,
+                         ours, paper, ylabel="value (lower is better)")]
+    if curves:
+        figs.append(energy_figure(ctx.fig(f"{NAME}_fig3b.png"), curves, ctx.budget))
+        md += ("\nFigure 3b (second figure): H_φ along one zero-action and one random-action "
+               f"open-loop rollout of the seed-{curves['seed']} model, per integrator.\n")
+    return R.TableOutput(NAME, md + "\n", figs, {"reason": reason})
+
+
+def energy_figure(path: str, curves: Mapping[str, Any], budget: str) -> str:
+    """The paper's Figure 3b: H_φ(z_t) along a zero-action and a random-action rollout."""
+    plt = R._plt()
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), dpi=120, sharey=False)
+    styles = {"leapfrog": "-", "euler": "--"}
+    for ax, kind in zip(axes, ("zero", "random")):
+        for integ, c in curves["by_integrator"].items():
+            h = c[kind]
+            ax.plot(range(len(h)), h, styles.get(integ, ":"), label=integ)
+        ax.set_title(f"{kind}-action rollout")
+        ax.set_xlabel("imagined step t")
+        ax.set_ylabel("H_φ(z_t)")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"Figure 3b — H_φ along open-loop rollouts, AcrobotSwingup, budget "
+                 f"{budget}, seed {curves['seed']}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

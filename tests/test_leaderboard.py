@@ -138,8 +138,10 @@ def fixture(tmp_path_factory):
         assert m.unavailable() is None
         ctx.mstore.mark_running(m.key, m.config)
         s = m.seed
+        curve = {"zero": [1.0, 1.1, 0.9], "random": [1.0, 1.5, 2.0]}
         ctx.mstore.mark_done(m.key, {"euler": {"mse": 0.2 + 0.01 * s, "sigma_h": 0.1},
-                                     "leapfrog": {"mse": 0.19, "sigma_h": 0.01 + 0.01 * s}})
+                                     "leapfrog": {"mse": 0.19, "sigma_h": 0.01 + 0.01 * s},
+                                     "energy_curves": {"euler": curve, "leapfrog": curve}})
     from leaderboard import table11
     (m11,) = table11.measurements(ctx)
     assert m11.config["agents"] == ["dreamerv3", "dreamsac"]
@@ -208,6 +210,10 @@ def test_every_table_renders_from_the_fixture_store(rendered):
     assert "499.91" in t8 and "not the seed's setting" in t8
     t10 = outs["table10"].markdown
     assert "0.205 [" in t10 and "0.215 (Table 10" in t10
+    assert "Figure 3b" in t10
+    assert [os.path.basename(f) for f in outs["table10"].figures] == ["table10.png",
+                                                                     "table10_fig3b.png"]
+    assert all(os.path.getsize(f) > 5000 for f in outs["table10"].figures)
     t11 = outs["table11"].markdown
     assert "| DreamSAC | 1.50× |" in t11 and "1.20×" in t11 and "1.35 (Table 11" in t11
 
