@@ -426,3 +426,29 @@ def test_separable_imagination_carries_the_leapfrog_cache_exactly():
                        method="leapfrog", dt=d.ham.dt)
     assert torch.allclose(s["z"][..., :8], qs[-1], atol=1e-5)
     assert torch.allclose(s["z"][..., 8:], ps[-1], atol=1e-5)
+
+
+def test_trajectory_energy_reuses_the_integrator_and_matches_energy():
+    """Imagination carries V and ∂V/∂q from the leapfrog steps; the |ΔH| reward built on
+    them has the value and the gradient (to the trajectory) of a fresh pass of H_phi."""
+    agent = tiny(ham_separable=True)
+    wm, dyn = agent.wm, agent.wm.dynamics
+    torch.manual_seed(0)
+    start = dyn.initial(5)
+    start = {**start, "z": torch.randn_like(start["z"]), "deter": torch.randn_like(start["deter"])}
+    actor = agent.behavior.actor
+
+    def policy(feat):
+        dist = actor(feat)
+        return dist.sample(agent.generator), dist.entropy()
+
+    traj = wm.imagine(policy, start, 4)
+    state = traj["state"]
+    assert "potential" in state and "leapfrog" not in state     # stacked tensors only
+    fast, slow = dyn.trajectory_energy(state), dyn.energy(state)
+    assert torch.allclose(fast, slow, atol=1e-5)
+    g_fast = torch.autograd.grad(fast.sum(), list(actor.parameters()), retain_graph=True)
+    g_slow = torch.autograd.grad(slow.sum(), list(actor.parameters()))
+    for a, b in zip(g_fast, g_slow):
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-4)
+    assert any(float(a.abs().max()) > 0 for a in g_fast)

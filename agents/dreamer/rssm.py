@@ -15,7 +15,9 @@ RSSM without touching the world model, the behaviour learner or the exploration 
 - ``obs_step(state, prev_action, embed, is_first, sample=True) -> post`` — one filtering
   step (acting; ``sample=False`` takes the posterior's mode, for deterministic evaluation);
 - ``img_step(state, action) -> prior`` — one prior step (used by imagination; a model
-  may expose ``imagine_step`` to integrate differently there);
+  may expose ``imagine_step`` to integrate differently there, and ``imagine_start(state)
+  -> state`` to prepare the start states; entries of an imagined state that are not
+  tensors, such as an integrator's cache, are carried from step to step, not stacked);
 - ``posterior_parameters()`` (optional) — the posterior path, frozen with the encoder;
 - ``kl(lhs, rhs) -> [...]`` — KL[lhs || rhs] per step, summed over latents; the world model
   applies the stop-gradients, free bits and β weights;

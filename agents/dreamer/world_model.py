@@ -163,7 +163,7 @@ class WorldModel(nn.Module):
         ``feat`` ``[H+1, N, F]``, ``action`` and ``entropy`` ``[H+1, N(, A)]``.
         """
         step = getattr(self.dynamics, "imagine_step", self.dynamics.img_step)
-        state = start
+        state = getattr(self.dynamics, "imagine_start", lambda s: s)(start)
         states, feats, actions, ents = [], [], [], []
         for i in range(horizon + 1):
             feat = self.dynamics.feat(state)
@@ -174,6 +174,7 @@ class WorldModel(nn.Module):
             ents.append(ent)
             if i < horizon:
                 state = step(state, action)
-        stacked = {k: torch.stack([s[k] for s in states]) for k in states[0]}
+        stacked = {k: torch.stack([s[k] for s in states]) for k, v in states[0].items()
+                   if isinstance(v, torch.Tensor)}
         return {"state": stacked, "feat": torch.stack(feats), "action": torch.stack(actions),
                 "entropy": torch.stack(ents)}

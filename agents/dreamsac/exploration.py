@@ -52,7 +52,7 @@ def scaled_t_anneal(env_id: str | None, pretrain_steps: int | None,
 
 def symmetry_reward(dynamics, state: dict) -> torch.Tensor:
     """|H(Z_{t+1}) − H(Z_t)| along a trajectory ``[H+1, N, ...]`` → ``[H, N]`` (fp32)."""
-    energy = dynamics.energy(state).float()
+    energy = getattr(dynamics, "trajectory_energy", dynamics.energy)(state).float()
     return (energy[1:] - energy[:-1]).abs()
 
 

@@ -46,7 +46,7 @@ InputMatrixFn = Callable[[Tensor], Tensor]
 __all__ = [
     "Separable", "is_separable", "count_grad_evals",
     "euler_step", "symplectic_euler_step", "leapfrog_step", "separable_leapfrog_step",
-    "LeapfrogCache",
+    "LeapfrogCache", "leapfrog_cache",
     "INTEGRATORS", "get_integrator", "rollout", "energy_std",
 ]
 
@@ -122,13 +122,18 @@ def _grad(out: Tensor, x: Tensor, create_graph: bool) -> Tensor:
 
 
 def _dH_dq(H, q: Tensor, p: Tensor, create_graph: bool) -> Tensor:
+    return _dH_dq_and_value(H, q, p, create_graph)[0]
+
+
+def _dH_dq_and_value(H, q: Tensor, p: Tensor, create_graph: bool) -> tuple[Tensor, Tensor]:
+    """(∂H/∂q, the energy differentiated: V(q) if H is separable, else H(q, p))."""
     _tick()
     with torch.enable_grad():
         qi = _leaf(q, create_graph)
-        pi = p if create_graph else p.detach()
-        if is_separable(H):
-            return _grad(H.potential(qi).float(), qi, create_graph)
-        return _grad(H(qi, pi).float(), qi, create_graph)
+        pi = p if create_graph or p is None else p.detach()
+        e = (H.potential(qi) if is_separable(H) else H(qi, pi)).float()
+        d = _grad(e, qi, create_graph)
+    return d, (e if create_graph else e.detach())
 
 
 def _dH_dp(H, q: Tensor, p: Tensor, create_graph: bool) -> Tensor:
@@ -215,6 +220,17 @@ class LeapfrogCache(NamedTuple):
     """What a separable leapfrog step knows at its end point q_{t+1}, for the next step."""
     dVdq: Tensor                    # ∂V/∂q at q_{t+1}
     G: Optional[Tensor] = None      # g(q_{t+1}), the input matrix (None without control)
+    V: Optional[Tensor] = None      # V(q_{t+1}), the potential itself
+
+
+def leapfrog_cache(H, g: Optional[InputMatrixFn], q: Tensor,
+                   create_graph: bool = False) -> LeapfrogCache:
+    """The cache of a separable H at a point where no step has ended (a rollout's start)."""
+    q = q.float()
+    with _no_autocast(q):
+        d, v = _dH_dq_and_value(H, q, None, create_graph)
+        G = None if g is None else g(q)
+    return LeapfrogCache(d, G, v)
 
 
 def separable_leapfrog_step(H, g: Optional[InputMatrixFn], q: Tensor, p: Tensor,
@@ -237,10 +253,10 @@ def separable_leapfrog_step(H, g: Optional[InputMatrixFn], q: Tensor, p: Tensor,
         G0 = None if cache is None else cache.G
         p_half = _kick(p, 0.5 * dt, f0, _force(g, q, a, G0))                    # Eq. 12
         q1 = q + dt * _dH_dp(H, q, p_half, create_graph)                        # Eq. 13
-        f1 = _dH_dq(H, q1, p_half, create_graph)
+        f1, V1 = _dH_dq_and_value(H, q1, p_half, create_graph)
         G1 = None if g is None or a is None else g(q1)
         p1 = _kick(p_half, 0.5 * dt, f1, _force(g, q1, a, G1))                  # Eq. 14
-    return q1, p1, LeapfrogCache(f1, G1)
+    return q1, p1, LeapfrogCache(f1, G1, V1)
 
 
 def leapfrog_step(H: HamiltonianFn, g: Optional[InputMatrixFn], q: Tensor, p: Tensor,

@@ -214,29 +214,46 @@ class SlotHamiltonianDynamics(nn.Module):
                  "slots": post["slots"]}
         return post, prior
 
+    def _carries_cache(self, integrator: str) -> bool:
+        """Leapfrog on a separable H along the integrated (noiseless) points: what a step
+        computes at its end point is valid at the next step's start."""
+        return integrator == "leapfrog" and self.ham.separable and not self.imag_noise
+
+    def imagine_start(self, state: State) -> State:
+        """Imagination's start states, with the leapfrog cache at their q (computed here
+        instead of in the first step, so the start state holds its potential too)."""
+        if not self._carries_cache(self.imag_integrator):
+            return state
+        q = state["z"][..., :self.d]
+        cache = _int.leapfrog_cache(self.ham.H, self.ham.g, q)
+        return {**state, **self._cache_entries(cache)}
+
+    @staticmethod
+    def _cache_entries(cache) -> State:
+        # the tensors (stacked along the trajectory) and the cache itself (carried only)
+        return {"potential": cache.V, "potential_grad": cache.dVdq, "leapfrog": cache}
+
     def img_step(self, state: State, action: torch.Tensor, integrator: str | None = None
                  ) -> State:
         """One imagined step. With a separable H and leapfrog, what is known at the new q
-        (∂V/∂q, g_phi's hidden layers) is carried in the state (``leapfrog``) and reused
-        by the next step: one derivative of V and one g_phi per step.
+        (∂V/∂q, V, g_phi(q)) is carried in the state and reused by the next step (one
+        derivative of V and one g_phi per step) and by :meth:`trajectory_energy`.
 
         Without ``imag_noise`` the step is deterministic, so its ``std`` is 0 (the prior's
         std head is not evaluated)."""
         deter = self._recur(state, action)
         integrator = integrator or self.imag_integrator
+        q, p = state["z"][..., :self.d], state["z"][..., self.d:]
         extra = {}
         if integrator == "leapfrog" and self.ham.separable:
-            z = state["z"]
             q1, p1, cache = _int.separable_leapfrog_step(
-                self.ham.H, self.ham.g, z[..., :self.d], z[..., self.d:], action, self.ham.dt,
-                create_graph=False, cache=state.get("leapfrog"))
-            mean = torch.cat([q1, p1], -1)
-            if not self.imag_noise:       # the cache holds only at the integrated point
-                extra["leapfrog"] = cache
+                self.ham.H, self.ham.g, q, p, action, self.ham.dt, create_graph=False,
+                cache=state.get("leapfrog"))
+            if self._carries_cache(integrator):
+                extra = self._cache_entries(cache)
         else:
-            q, p = state["z"][..., :self.d], state["z"][..., self.d:]
             q1, p1 = self.ham.step(q, p, action, integrator=integrator, create_graph=False)
-            mean = torch.cat([q1, p1], -1)
+        mean = torch.cat([q1, p1], -1)
         if self.imag_noise:
             std = self._std(self.prior_std(mean))
             z = self._sample(mean, std, True)
@@ -247,6 +264,19 @@ class SlotHamiltonianDynamics(nn.Module):
 
     def imagine_step(self, state: State, action: torch.Tensor) -> State:
         return self.img_step(state, action, self.imag_integrator)
+
+    def trajectory_energy(self, state: State) -> torch.Tensor:
+        """H_phi along an imagined trajectory ``[H+1, N, ...]``, reusing the potential the
+        integrator computed at every point (no second pass of V). Same value, and the same
+        gradient with respect to the trajectory, as ``energy``: V enters as its first-order
+        expansion V(q̄) + ∂V/∂q(q̄)·(q − q̄) at q̄ = q. No gradient reaches H_phi's
+        parameters through V: for rewards only (the actor's objective), never for a loss
+        on H_phi."""
+        if "potential" not in state:
+            return self.energy(state)
+        q, p = self.qp(state)
+        dv = (state["potential_grad"] * (q - q.detach())).sum((-1, -2))
+        return self.ham.H.kinetic(p) + state["potential"] + dv
 
 
 class SlotDecoder(nn.Module):
