@@ -213,9 +213,12 @@ def write_leaderboard(path: str, outs, a, seeds, log, wall_s: float, argv) -> No
              "", banner(a.budget, a.tasks, seeds, a.render_only),
              "## How to regenerate", "",
              "This file (exactly as committed):", "", "```", cmd, "```", "",
-             "CPU budget (hours on a 2-core machine; local process pool):", "", "```",
-             "python -m leaderboard all --budget cpu --results runs/results-cpu.sqlite "
-             "--backend local --workers 2", "```", "",
+             "CPU budget (local process pool; one job is ≈ 6 h of a 2-core machine, so "
+             "the whole grid (≈ 400 jobs) is weeks of one such machine — take a subset "
+             "with `--tasks` and `--seeds`, or run it on Ray; one torch thread per job, "
+             "see bench/README.md, \"Threads\"):", "", "```",
+             "OMP_NUM_THREADS=1 python -m leaderboard all --budget cpu --results "
+             "runs/results-cpu.sqlite --backend local --workers 2", "```", "",
              "Paper budget (supplementary Table 7; a Ray cluster):", "", "```",
              "ray start --head   # or an existing cluster",
              "python -m leaderboard all --budget paper --results runs/results-paper.sqlite "
