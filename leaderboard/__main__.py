@@ -76,7 +76,9 @@ def run_table(name: str, ctx, *, run: bool, backend_factory=None, executor=None,
             jobs = grid.all_jobs(resolved)
             miss = grid.missing_jobs(resolved, ctx.store)
             c = {"jobs": len(jobs), "ran": 0, "skipped": len(jobs) - len(miss), "failed": 0}
-        counts.update(jobs=c["jobs"], ran=c["ran"], skipped=c["skipped"], failed=c["failed"])
+        counts.update(jobs=c["jobs"], ran=c["ran"], skipped=c["skipped"], failed=c["failed"],
+                      stopped=c.get("stopped"))
+        run = run and not counts["stopped"]     # SIGTERM: no measurement either
         rows = [ctx.store.get(j.key) for j in grid.all_jobs(resolved)]
         counts["stored_wall_s"] = sum(r["wall_s"] or 0.0 for r in rows
                                       if r is not None and r["status"] == "done")
@@ -194,6 +196,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"leaderboard: {line} -> {md_path}", file=sys.stderr, flush=True)
             outs.append(out)
             log.append(line)
+            if c.get("stopped"):
+                print(f"leaderboard: stopped by {c['stopped']}: the running jobs "
+                      f"checkpointed; no further table runs; give the same command again "
+                      f"to resume", file=sys.stderr)
+                return 130
     finally:
         if not a.no_run:
             lock.release()

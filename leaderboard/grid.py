@@ -154,7 +154,8 @@ def run_missing(resolved: Sequence[ResolvedCell], store: ResultsStore, backend=N
         backend = make_backend(backend_name, workers, ray_address, runs_dir)
     out = backends.run_grid(jobs, store, backend, progress=progress, runs_dir=runs_dir)
     return {"jobs": len(jobs), "ran": len(out["done"]) + len(out["failed"]),
-            "skipped": len(out["skipped"]), "failed": len(out["failed"])}
+            "skipped": len(out["skipped"]), "failed": len(out["failed"]),
+            "stopped": out.get("stop_reason")}
 
 
 @dataclass

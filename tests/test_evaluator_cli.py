@@ -181,6 +181,55 @@ def test_sigkill_mid_grid_then_rerun_finishes_every_job_exactly_once(tmp_path):
     assert comparable(killed) == comparable(ref)
 
 
+@pytest.mark.parametrize("workers", ["1", "0"])      # a worker process; in the driver
+def test_sigterm_checkpoints_and_stops_then_the_same_command_resumes(tmp_path, workers):
+    """What a cluster scheduler does before preempting: SIGTERM to every process of the
+    job. The running job checkpoints at its next episode boundary and stops, no new job
+    starts, the exit code says interrupted; the same command resumes from that point."""
+    res = tmp_path / "results.sqlite"
+    slow = {"pretrain_steps": 4000, "adapt_steps": 80, "update_cost_s": 0.01,
+            "checkpoint_every": 10 ** 6}          # the only mid-phase checkpoint: the stop's
+    args = ["--agent", "random", "--env", ENV_A, "--seeds", "0", "1", "--workers", workers,
+            "--results", str(res), "--no-tensorboard", *tiny_cli(**slow)]
+    cmd = [sys.executable, "-m", "ood_suite.evaluator.cli", *args]
+    proc = subprocess.Popen(cmd, env=cli_env(), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.monotonic() + 120
+    job_dir = None
+    try:
+        while time.monotonic() < deadline and proc.poll() is None and job_dir is None:
+            time.sleep(0.1)
+            try:
+                rows = rows_of(res) if res.exists() else []
+            except sqlite3.Error:
+                continue
+            for r in rows:
+                m = Path(r["job_dir"], "metrics.jsonl")
+                if r["status"] == "running" and m.exists() and m.stat().st_size > 0:
+                    job_dir = Path(r["job_dir"])
+        assert job_dir is not None, "the job never got going: " + proc.stderr.read().decode()
+        os.killpg(proc.pid, signal.SIGTERM)
+        rc = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    err = proc.stderr.read().decode()
+    assert rc == cli.EXIT_INTERRUPTED, err[-2000:]
+    assert "stopped by SIGTERM" in err and "give the same command again" in err
+    (row,) = rows_of(res)                         # seed 1 never started
+    assert row["status"] == "failed" and "stopped by SIGTERM in pretrain" in row["error"]
+    ckpts = [n.name for n in (job_dir / "ckpt").iterdir()]
+    assert any(n.startswith("ckpt-00-") and n.endswith("-0") for n in ckpts), ckpts
+
+    p = ood_eval(*args, "--no-progress")
+    assert p.returncode == 0, p.stderr
+    after = rows_of(res)
+    assert [r["status"] for r in after] == ["done", "done"]
+    stopped = next(r for r in after if r["seed"] == row["seed"])
+    assert stopped["attempts"] == 2 and "resuming from ckpt-00-" in p.stderr
+    assert any(ph.get("resumed_at") for ph in stopped["phases"])
+
+
 def test_corrupt_results_file_is_a_clear_error(tmp_path, capsys):
     bad = tmp_path / "results.sqlite"
     bad.write_bytes(b"\x00garbage" * 512)

@@ -29,7 +29,8 @@ import traceback
 from typing import Any, Callable, Iterable
 
 from ood_suite.evaluator.protocols import Job
-from ood_suite.evaluator.runner import RunOptions, estimate_total_steps, run_job
+from ood_suite.evaluator.runner import (STOP, RunOptions, estimate_total_steps,
+                                        install_stop_signal, run_job)
 
 _ENV_DEFAULTS = {"MUJOCO_GL": "egl", "OMP_WAIT_POLICY": "PASSIVE"}
 
@@ -61,6 +62,7 @@ def _options(opts: dict, progress: Callable | None) -> RunOptions:
 
 def _local_worker(job: dict, opts: dict, events, parent_pid: int) -> None:
     _die_with_parent(parent_pid)
+    install_stop_signal()     # SIGTERM: checkpoint at the next episode boundary, then stop
     _worker_env()
     key = _key_of(job)
     try:
@@ -161,6 +163,15 @@ class LocalBackend:
                 self.resolved.add(key)
                 del self.procs[key]
         return out
+
+    def stop(self) -> None:
+        """Ask every running job to checkpoint and stop (SIGTERM to its worker)."""
+        for p in self.procs.values():
+            if p.is_alive() and p.pid is not None:
+                try:
+                    os.kill(p.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
 
     def shutdown(self, abort: bool = False) -> None:
         for p in self.procs.values():
@@ -334,7 +345,9 @@ class _Progress:
 
 def run_grid(jobs: Iterable[Job], store, backend, *, force: bool = False,
              progress: bool = False, runs_dir: str = "runs") -> dict[str, list[Job]]:
-    """Run every job of the grid not yet done; returns {"done", "skipped", "failed"}."""
+    """Run every job of the grid not yet done; returns {"done", "skipped", "failed"} (and
+    ``stop_reason``, ``not_started``: after SIGTERM no job starts, the running ones
+    checkpoint and stop — they are stored as failed, and a rerun resumes them)."""
     jobs = list(jobs)
     out: dict[str, list[Job]] = {"done": [], "skipped": [], "failed": []}
     todo = []
@@ -354,9 +367,14 @@ def run_grid(jobs: Iterable[Job], store, backend, *, force: bool = False,
         backend.on_progress = bar.update
     pending = collections.deque(todo)
     running: dict[str, Job] = {}
+
+    def on_stop(reason: str) -> None:
+        # no new job; the running ones checkpoint and stop (inline: this process's STOP)
+        getattr(backend, "stop", lambda: None)()
+    previous = install_stop_signal(on_stop)
     try:
         while pending or running:
-            while pending and len(running) < backend.capacity:
+            while pending and len(running) < backend.capacity and STOP.reason is None:
                 job = pending.popleft()
                 store.mark_running(job.key, job.to_dict(),
                                    os.path.join(runs_dir, "jobs", job.dirname))
@@ -381,10 +399,18 @@ def run_grid(jobs: Iterable[Job], store, backend, *, force: bool = False,
                     last = str(payload).strip().splitlines()[-1] if payload else "?"
                     bar.write(f"ood-eval: job failed: {job.spec.agent} {job.spec.env_id} "
                               f"{job.protocol} seed {job.spec.seed}: {last}")
+            if STOP.reason is not None and not running:
+                break
     except BaseException:
         backend.shutdown(abort=True)
         bar.close()
         raise
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+        out["stop_reason"] = STOP.reason
+        STOP.clear()
     backend.shutdown()
     bar.close()
+    out["not_started"] = list(pending) if out["stop_reason"] else []
     return out

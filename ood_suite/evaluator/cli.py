@@ -255,6 +255,11 @@ def cmd_run(a: argparse.Namespace) -> int:
     n_done, n_skip, n_fail = len(out["done"]), len(out["skipped"]), len(out["failed"])
     print(f"ood-eval: {n_done} done, {n_skip} already done (skipped), {n_fail} failed; "
           f"results in {a.results}", file=sys.stderr)
+    if out.get("stop_reason"):
+        _err(f"stopped by {out['stop_reason']}: {n_fail} running job(s) checkpointed and "
+             f"stopped, {len(out['not_started'])} not started; give the same command again "
+             f"to resume")
+        return EXIT_INTERRUPTED
     return EXIT_FAILED if n_fail else 0
 
 

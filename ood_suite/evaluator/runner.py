@@ -50,7 +50,46 @@ def derive_seed(*parts: Any) -> int:
 
 
 class Interrupted(RuntimeError):
-    """Raised by the ``stop_after_env_steps`` testing hook (as if the process died)."""
+    """A job stopped before its end: by a stop request (SIGTERM) after a checkpoint, or by
+    the ``stop_after_env_steps`` testing hook (as if the process died)."""
+
+
+class StopRequest:
+    """Process-wide request to stop running jobs at their next safe point.
+
+    Set by SIGTERM (``install_stop_signal``; what a cluster scheduler sends before it
+    preempts) or by ``request``: a learning phase then checkpoints at the next moment
+    every env is at an episode boundary and raises :class:`Interrupted`; the same command
+    resumes from that checkpoint. An evaluation stage (not checkpointed) stops at its
+    next episode boundary.
+    """
+
+    def __init__(self) -> None:
+        self.reason: str | None = None
+
+    def request(self, reason: str) -> None:
+        self.reason = self.reason or reason
+
+    def clear(self) -> None:
+        self.reason = None
+
+
+STOP = StopRequest()
+
+
+def install_stop_signal(on_stop: Callable[[str], None] | None = None) -> Any:
+    """SIGTERM → ``STOP.request("SIGTERM")`` (then ``on_stop``), in the main thread only.
+    Returns the previous handler (to restore), or None where nothing was installed."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame) -> None:
+        STOP.request(signal.Signals(signum).name)
+        if on_stop is not None:
+            on_stop(STOP.reason)
+    return signal.signal(signal.SIGTERM, handler)
 
 
 def _stderr(msg: str) -> None:
@@ -466,12 +505,19 @@ class JobRunner:
                     st["accum"], st["accum_n"] = {}, 0
                     t_log, steps_log, upd_log = now, st["env_steps"], st["updates"]
                 self._progress(self._prior_steps(k) + st["env_steps"], stage.phase)
-                if (self.checkpointable and done.all() and st["env_steps"] >= st["next_ckpt"]
-                        and st["env_steps"] < stage.steps):
+                stopping = STOP.reason is not None and done.all()
+                if (self.checkpointable and done.all() and st["env_steps"] < stage.steps
+                        and (st["env_steps"] >= st["next_ckpt"] or stopping)):
                     st["next_ckpt"] = st["env_steps"] + int(cfg["checkpoint_every"])
                     st["rng"] = rng.bit_generator.state
                     st["wall_s"] = wall0 + time.monotonic() - t_start
                     self._save(k, stage, False, st, replay, metrics)
+                if stopping and st["env_steps"] < stage.steps:
+                    saved = ("checkpoint" if self.checkpointable else
+                             "no checkpoint (the agent cannot save)")
+                    raise Interrupted(f"stopped by {STOP.reason} in {stage.phase} at "
+                                      f"{st['env_steps']} env steps; {saved}; give the "
+                                      f"same command again to resume")
                 if (self.opts.stop_after_env_steps is not None
                         and self.run_steps >= self.opts.stop_after_env_steps):
                     raise Interrupted(f"stopped after {self.run_steps} env steps (testing hook)")
@@ -550,6 +596,10 @@ class JobRunner:
                             self.last_return = returns[j]
                     if finished >= n_eps:
                         break
+                    if STOP.reason is not None:     # evaluation is not checkpointed
+                        raise Interrupted(f"stopped by {STOP.reason} during evaluation "
+                                          f"({finished} of {n_eps} episodes); give the same "
+                                          f"command again to rerun the evaluation")
                     new_seeds = [assign(i) if done[i] else None for i in range(n)]
                     new, _ = envs.reset(seed=new_seeds, options={"reset_mask": done.copy()})
                     obs = _put(obs, idx, new)
