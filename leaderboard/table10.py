@@ -189,14 +189,15 @@ def render(ctx: Context, resolved, measurements_: list[Measurement]) -> R.TableO
             paper.append(e["value"] if e else None)
         body.append(line)
     extra = [f"Measurement jobs: one pre-trained `{AGENT}` model per seed "
-             f"(`{ENV}`, zeroshot-a), {EPISODES.get(ctx.budget, 2)} rollouts of H = "
+             f"(`{ENV}`, zeroshot-a stopped after the reward-free pretraining: "
+             f"adapt_steps=0), {EPISODES.get(ctx.budget, 2)} rollouts of H = "
              f"{HORIZON} steps per measurement; interval over models."]
     md = R.header(TITLE, ctx.budget, ctx.seeds, extra) + "\n" + R.markdown_table(headers, body)
     figs = [R.bar_figure(ctx.fig(f"{NAME}.png"), f"{TITLE} (budget {ctx.budget})", labels,
                          ours, paper, ylabel="value (lower is better)")]
     if curves:
         figs.append(energy_figure(ctx.fig(f"{NAME}_fig3b.png"), curves, ctx.budget))
-        md += ("\nFigure 3b (second figure): H_φ along one zero-action and one random-action "
+        md += ("\n\nFigure 3b (second figure): H_φ along one zero-action and one random-action "
                f"open-loop rollout of the seed-{curves['seed']} model, per integrator.\n")
     return R.TableOutput(NAME, md + "\n", figs, {"reason": reason})
 
