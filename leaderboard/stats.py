@@ -165,6 +165,9 @@ def probability_of_improvement(matrices: Mapping[str, np.ndarray], pairs: Sequen
         if min(mx.shape[0], my.shape[0]) < 2:
             out[key] = Estimate(p, None, None, min(mx.shape[0], my.shape[0]))
             continue
+        # the two-sample bootstrap also draws from numpy's global generator (despite
+        # random_state): without this, two renders of one table differed in the 3rd digit
+        np.random.seed(seed)
         point, ci = rly.get_interval_estimates(
             {key: [mx, my]}, lambda a, b: np.array([poi_fast(a, b)]),
             reps=reps, confidence_interval_size=CONFIDENCE, random_state=_state(seed))

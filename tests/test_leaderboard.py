@@ -309,3 +309,15 @@ def test_config_overrides_are_distinct_jobs():
     default = grid.resolve_cells([grid.Cell("d", "c", "dreamsac", "OOD/ReacherHard-UnseenView-v0",
                                             "zeroshot-a")], "smoke", [0])[0]
     assert default.jobs[0].key == rs[1].jobs[0].key     # tau=0.07 is DreamSAC's default
+
+
+def test_intervals_are_reproducible_whatever_the_global_rng():
+    """Rendering a table twice from the same store must print the same intervals."""
+    rng = np.random.default_rng(0)
+    m = {"a": rng.random((2, 4)), "b": rng.random((2, 4))}
+    outs = []
+    for disturb in (1, 7):
+        np.random.seed(disturb)
+        outs.append((S.probability_of_improvement(m, [("a", "b")], reps=300),
+                     S.iqm_estimates(m, reps=300), S.cell_estimate([1.0, 2.0, 4.0], reps=300)))
+    assert outs[0] == outs[1]
