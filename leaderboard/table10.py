@@ -145,7 +145,8 @@ def integrator_report(agent, frames, actions, *, integrator: str, horizon: int
         errs, energies = [], [wm.dynamics.energy(state).detach().reshape(n)]
         for t in range(horizon):
             state = wm.dynamics.img_step(state, act[:, t], integrator)
-            state = {k: v.detach() for k, v in state.items()}
+            # tensors only: a leapfrog step also returns its cache (recomputed if dropped)
+            state = {k: v.detach() for k, v in state.items() if isinstance(v, torch.Tensor)}
             pred = wm.decoder(wm.dynamics.feat(state)).detach()
             errs.append(((pred - img[:, t + 1]) ** 2).mean().item())
             energies.append(wm.dynamics.energy(state).detach().reshape(n))

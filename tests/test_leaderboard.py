@@ -321,3 +321,22 @@ def test_intervals_are_reproducible_whatever_the_global_rng():
         outs.append((S.probability_of_improvement(m, [("a", "b")], reps=300),
                      S.iqm_estimates(m, reps=300), S.cell_estimate([1.0, 2.0, 4.0], reps=300)))
     assert outs[0] == outs[1]
+
+
+def test_integrator_report_on_a_separable_model():
+    """The cpu preset's separable H_phi: leapfrog steps carry a cache in the state."""
+    import gymnasium as gym
+    from agents.dreamsac.agent import DreamSAC
+    from leaderboard.table10 import integrator_report
+    obs = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
+    act = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    agent = DreamSAC(obs, act, {"preset": "tiny", "ham_separable": True}, seed=0)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (2, 6, 64, 64, 3), dtype=np.uint8)
+    actions = np.zeros((2, 5, 1), np.float32)
+    reps = {i: integrator_report(agent, frames, actions, integrator=i, horizon=5)
+            for i in ("euler", "leapfrog")}
+    for r in reps.values():
+        assert np.isfinite(r["mse"]) and r["sigma_h"] >= 0 and len(r["energy"]) == 6
+    # the same start state (the posterior mean) for both integrators
+    assert reps["euler"]["energy"][0] == reps["leapfrog"]["energy"][0]
