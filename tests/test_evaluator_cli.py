@@ -322,6 +322,29 @@ def test_failing_jobs_are_stored_and_the_grid_goes_on(tmp_path):
     assert "error: ValueError: boom" in shown
 
 
+def test_a_job_whose_worker_crashed_is_started_again_from_its_checkpoint(tmp_path):
+    res, marker = tmp_path / "results.sqlite", tmp_path / "crashed-once"
+    env = dict(cli_env(), OOD_TEST_CRASH_MARKER=str(marker))
+    base = ["--agent", "test_evaluator_helpers:FlakyCrashingAgent", "--env", ENV_A,
+            "--seeds", "0", "--workers", "1", "--no-tensorboard", "--no-progress", *tiny_cli()]
+    p = subprocess.run([sys.executable, "-m", "ood_suite.evaluator.cli", *base,
+                        "--results", str(res)], env=env, capture_output=True, text=True,
+                       timeout=240)
+    assert p.returncode == 0, p.stderr
+    assert marker.exists() and "SIGSEGV" in p.stderr and "retry 1 of 1" in p.stderr
+    (row,) = rows_of(res)
+    assert row["status"] == "done" and row["attempts"] == 2
+    assert "resuming from ckpt-" in p.stderr and any(ph.get("resumed_at") for ph in row["phases"])
+    # with --retries 0 the same crash is a failed job
+    marker.unlink()
+    res0 = tmp_path / "results0.sqlite"
+    p = subprocess.run([sys.executable, "-m", "ood_suite.evaluator.cli", *base, "--retries",
+                        "0", "--results", str(res0), "--runs-dir", str(tmp_path / "runs0")],
+                       env=env, capture_output=True, text=True, timeout=240)
+    assert p.returncode == 1 and "job failed" in p.stderr
+    assert rows_of(res0)[0]["status"] == "failed"
+
+
 # -- the progress bar ----------------------------------------------------------------------------
 @pytest.mark.parametrize("flag", [[], ["--no-progress", "--workers", "0"]])
 def test_progress_bar_only_on_a_terminal(tmp_path, flag):

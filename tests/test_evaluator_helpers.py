@@ -71,6 +71,22 @@ class CrashingAgent(RandomAgent):
         os.kill(os.getpid(), signal.SIGSEGV)
 
 
+class FlakyCrashingAgent(RandomAgent):
+    """Kills its own process with SIGSEGV once (the first time, marked by the file named in
+    $OOD_TEST_CRASH_MARKER), halfway through pretraining: a crash that a retry survives."""
+
+    name = "flaky"
+
+    def train(self, batch):
+        marker = os.environ["OOD_TEST_CRASH_MARKER"]
+        self._n = getattr(self, "_n", 0) + 1
+        if self._n > 5 and not os.path.exists(marker):
+            open(marker, "w").close()
+            sys.stderr.flush()
+            os.kill(os.getpid(), signal.SIGSEGV)
+        return super().train(batch)
+
+
 class StatelessRandom(RandomAgent):
     """A random agent without save/load: never checkpointed (restarts from scratch)."""
 

@@ -127,6 +127,7 @@ class LocalBackend:
                              name=f"ood-eval-job-{key[:8]}", daemon=False)
         p.start()
         self.procs[key] = p
+        self.resolved.discard(key)      # a job started again (retry) is live again
 
     def _drain(self, out: list, timeout: float) -> None:
         try:
@@ -159,7 +160,7 @@ class LocalBackend:
                     code = p.exitcode
                     why = (f"signal {signal.Signals(-code).name}" if code and code < 0
                            else f"exit code {code}")
-                    out.append(("error", key, f"worker process died ({why}) without a result"))
+                    out.append(("error", key, f"{WORKER_DIED} ({why}) without a result"))
                 self.resolved.add(key)
                 del self.procs[key]
         return out
@@ -343,11 +344,21 @@ class _Progress:
             self.bar.close()
 
 
+#: how a job whose worker process died reads (LocalBackend.poll)
+WORKER_DIED = "worker process died"
+
+
 def run_grid(jobs: Iterable[Job], store, backend, *, force: bool = False,
-             progress: bool = False, runs_dir: str = "runs") -> dict[str, list[Job]]:
+             progress: bool = False, runs_dir: str = "runs", retries: int = 1
+             ) -> dict[str, list[Job]]:
     """Run every job of the grid not yet done; returns {"done", "skipped", "failed"} (and
     ``stop_reason``, ``not_started``: after SIGTERM no job starts, the running ones
-    checkpoint and stop — they are stored as failed, and a rerun resumes them)."""
+    checkpoint and stop — they are stored as failed, and a rerun resumes them).
+
+    A job whose worker process died (a native crash: SIGSEGV in a GL driver, the OOM
+    killer) is started again up to ``retries`` times; it resumes from its last checkpoint,
+    so its result is the one of an uninterrupted run. A Python exception is not retried:
+    it would only repeat. (Ray retries crashed workers itself.)"""
     jobs = list(jobs)
     out: dict[str, list[Job]] = {"done": [], "skipped": [], "failed": []}
     todo = []
@@ -367,6 +378,7 @@ def run_grid(jobs: Iterable[Job], store, backend, *, force: bool = False,
         backend.on_progress = bar.update
     pending = collections.deque(todo)
     running: dict[str, Job] = {}
+    retried: collections.Counter = collections.Counter()
 
     def on_stop(reason: str) -> None:
         # no new job; the running ones checkpoint and stop (inline: this process's STOP)
@@ -391,6 +403,14 @@ def run_grid(jobs: Iterable[Job], store, backend, *, force: bool = False,
                     out["done"].append(job)
                     del running[key]
                     bar.finish(key, totals[key], failed=False)
+                elif (kind == "error" and str(payload).startswith(WORKER_DIED)
+                        and retried[key] < retries and STOP.reason is None):
+                    retried[key] += 1
+                    del running[key]
+                    pending.appendleft(job)
+                    bar.write(f"ood-eval: {payload} — {job.spec.agent} {job.spec.env_id} "
+                              f"{job.protocol} seed {job.spec.seed}; starting it again from "
+                              f"its last checkpoint (retry {retried[key]} of {retries})")
                 elif kind == "error":
                     store.mark_failed(job.key, str(payload))
                     out["failed"].append(job)

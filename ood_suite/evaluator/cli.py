@@ -52,6 +52,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--backend", choices=("local", "ray"), default="local")
     r.add_argument("--ray-address", default=None,
                    help="Ray cluster address (default: start a local instance)")
+    r.add_argument("--retries", type=int, default=1,
+                   help="times a job whose worker process died (native crash) is started "
+                        "again from its last checkpoint (default 1)")
     r.add_argument("--workers", type=int, default=None,
                    help="concurrent jobs (local: processes, default 1, 0 = in this process; "
                         "ray: default all the cluster's CPUs)")
@@ -187,6 +190,8 @@ def build_grid(a: argparse.Namespace) -> list:
         raise UsageError(f"unknown budget {a.budget!r}; available: {', '.join(budgets.BUDGETS)}")
     if a.workers is not None and a.workers < 0:
         raise UsageError(f"--workers {a.workers}: must be >= 0")
+    if a.retries < 0:
+        raise UsageError(f"--retries {a.retries}: must be >= 0")
     classes = {}
     for name in a.agent:
         try:
@@ -246,7 +251,7 @@ def cmd_run(a: argparse.Namespace) -> int:
             raise UsageError(str(e)) from None
         progress = (not a.no_progress) and sys.stderr.isatty()
         out = backends.run_grid(jobs, db, backend, force=a.force, progress=progress,
-                                runs_dir=runs_dir)
+                                runs_dir=runs_dir, retries=a.retries)
         rows = [db.get(j.key) for j in jobs]
         _print(S.format_table([r for r in rows if r is not None]))
     finally:
