@@ -188,7 +188,8 @@ def test_sigterm_checkpoints_and_stops_then_the_same_command_resumes(tmp_path, w
     starts, the exit code says interrupted; the same command resumes from that point."""
     res = tmp_path / "results.sqlite"
     slow = {"pretrain_steps": 4000, "adapt_steps": 80, "update_cost_s": 0.01,
-            "checkpoint_every": 10 ** 6}          # the only mid-phase checkpoint: the stop's
+            "checkpoint_every": 10 ** 6,          # the only mid-phase checkpoint: the stop's
+            "num_envs": 2}                        # env subprocesses get the signal too
     args = ["--agent", "random", "--env", ENV_A, "--seeds", "0", "1", "--workers", workers,
             "--results", str(res), "--no-tensorboard", *tiny_cli(**slow)]
     cmd = [sys.executable, "-m", "ood_suite.evaluator.cli", *args]
@@ -215,7 +216,8 @@ def test_sigterm_checkpoints_and_stops_then_the_same_command_resumes(tmp_path, w
             os.killpg(proc.pid, signal.SIGKILL)
     err = proc.stderr.read().decode()
     assert rc == cli.EXIT_INTERRUPTED, err[-2000:]
-    assert "stopped by SIGTERM" in err and "give the same command again" in err
+    assert "stopped by SIGTERM: 1 running job(s) stopped at a safe point, 0 failed" in err
+    assert "give the same command again" in err
     (row,) = rows_of(res)                         # seed 1 never started
     assert row["status"] == "failed" and "stopped by SIGTERM in pretrain" in row["error"]
     ckpts = [n.name for n in (job_dir / "ckpt").iterdir()]

@@ -253,6 +253,7 @@ def cmd_run(a: argparse.Namespace) -> int:
         out = backends.run_grid(jobs, db, backend, force=a.force, progress=progress,
                                 runs_dir=runs_dir, retries=a.retries)
         rows = [db.get(j.key) for j in jobs]
+        db_rows = {j.key_str: r for j, r in zip(jobs, rows)}
         _print(S.format_table([r for r in rows if r is not None]))
     finally:
         lock.release()
@@ -261,9 +262,11 @@ def cmd_run(a: argparse.Namespace) -> int:
     print(f"ood-eval: {n_done} done, {n_skip} already done (skipped), {n_fail} failed; "
           f"results in {a.results}", file=sys.stderr)
     if out.get("stop_reason"):
-        _err(f"stopped by {out['stop_reason']}: {n_fail} running job(s) checkpointed and "
-             f"stopped, {len(out['not_started'])} not started; give the same command again "
-             f"to resume")
+        rows = [db_rows.get(j.key_str) for j in out["failed"]]
+        n_stopped = sum(1 for r in rows if r and "Interrupted: stopped by" in (r.get("error") or ""))
+        _err(f"stopped by {out['stop_reason']}: {n_stopped} running job(s) stopped at a safe "
+             f"point, {n_fail - n_stopped} failed otherwise, {len(out['not_started'])} not "
+             f"started; give the same command again to resume")
         return EXIT_INTERRUPTED
     return EXIT_FAILED if n_fail else 0
 

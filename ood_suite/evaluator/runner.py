@@ -125,7 +125,14 @@ def env_kwargs_for(env_id: str, config: Mapping[str, Any]) -> dict[str, Any]:
     return kwargs
 
 
-def _make_env(env_id: str, kwargs: dict, max_episode_steps: int | None):
+def _make_env(env_id: str, kwargs: dict, max_episode_steps: int | None,
+              runner_pid: int | None = None):
+    if runner_pid is not None and os.getpid() != runner_pid:
+        # an env subprocess of the runner (AsyncVectorEnv also builds one env in the runner
+        # itself, to read the spaces): SIGTERM is for the runner, which checkpoints and then
+        # closes its envs; a worker dying first would break the pipe mid-episode
+        import signal
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
     os.environ.setdefault("MUJOCO_GL", "egl")
     import gymnasium as gym
     import ood_suite  # noqa: F401
@@ -147,8 +154,10 @@ def make_vector_env(env_id: str, num_envs: int, config: Mapping[str, Any]):
     # copy=False: the runner copies what it keeps (one copy per step, not two)
     if num_envs == 1:
         return gym.vector.SyncVectorEnv([fn], copy=False, autoreset_mode=AutoresetMode.DISABLED)
-    return gym.vector.AsyncVectorEnv([fn] * num_envs, context="spawn", shared_memory=True,
-                                     copy=False, autoreset_mode=AutoresetMode.DISABLED)
+    worker_fn = functools.partial(fn, runner_pid=os.getpid())
+    return gym.vector.AsyncVectorEnv([worker_fn] * num_envs, context="spawn",
+                                     shared_memory=True, copy=False,
+                                     autoreset_mode=AutoresetMode.DISABLED)
 
 
 def episode_length_hint(env_id: str, config: Mapping[str, Any]) -> int:
