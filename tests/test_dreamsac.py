@@ -303,6 +303,8 @@ def test_opt_b_changes_H_and_not_the_encoder_opt_a_changes_neither():
     ids = {id(p) for p in enc}
     assert all(id(p) not in ids for p in H)
     assert all(id(p) in ids for p in wm.dynamics.slot_attn.parameters())
+    # and h_t's GRU, which q_phi reads: Opt B must not move it
+    assert all(id(p) in ids for p in wm.dynamics.gru.parameters())
 
 
 def test_actor_is_reinitialised_on_adaptation():
@@ -452,3 +454,56 @@ def test_trajectory_energy_reuses_the_integrator_and_matches_energy():
     for a, b in zip(g_fast, g_slow):
         assert torch.allclose(a, b, atol=1e-5, rtol=1e-4)
     assert any(float(a.abs().max()) > 0 for a in g_fast)
+
+
+@pytest.mark.parametrize("separable", [True, False])
+def test_imagined_states_have_the_true_gradient_with_respect_to_earlier_actions(separable):
+    """The actor learns by backpropagating through imagined leapfrog steps: the gradient of
+    a later Z with respect to the actions must be the rollout's true derivative (checked
+    against central finite differences), with every path — a → p (force), p → q (∂H/∂p)
+    and q → p (the force field ∂H/∂q) — not only the direct kick."""
+    agent = tiny(ham_separable=separable)
+    d = agent.wm.dynamics
+    g = torch.Generator().manual_seed(0)
+    start = d.initial(3)
+    start["z"] = torch.randn(3, 3, 16, generator=g)
+    acts = (torch.rand(4, 3, 2, generator=g) * 2 - 1).requires_grad_(True)
+    weights = torch.randn(3, 3, 16, generator=g)
+    direction = torch.randn(4, 3, 2, generator=g)
+
+    def final(a):
+        s = d.imagine_start(start)
+        for t in range(a.shape[0]):
+            s = d.imagine_step(s, a[t])
+        return (s["z"] * weights).sum()
+
+    # scale g_phi up from its 1e-3 initialisation, so the actions move the state measurably
+    with torch.no_grad():
+        d.ham.g.net[-1].weight.mul_(300.0)
+    (grad,) = torch.autograd.grad(final(acts), acts)
+    eps = 1e-2
+    with torch.no_grad():
+        fd = (final(acts + eps * direction) - final(acts - eps * direction)) / (2 * eps)
+    analytic = (grad * direction).sum()
+    assert abs(float(analytic - fd)) <= 2e-2 * abs(float(fd)) + 1e-4, (float(analytic), float(fd))
+    # q at the end depends on the first action (through p), not only p
+    s = d.imagine_start(start)
+    for t in range(acts.shape[0]):
+        s = d.imagine_step(s, acts[t])
+    (gq,) = torch.autograd.grad(s["z"][..., :8].sum(), acts)
+    assert float(gq[0].abs().max()) > 0
+
+
+def test_a_chunk_starting_mid_episode_has_no_prior_at_its_first_step():
+    """No previous Z is known there: both KL terms are 0 at that step (Φ(0, a) would train
+    H_phi at Z = 0); an episode's real first step keeps the N(0, I) prior."""
+    wm = tiny().wm
+    data = batch(b=2, t=4)
+    data["is_first"][1, 0] = False                     # row 1 starts mid-episode
+    d = preprocess(data, torch.device("cpu"))
+    post, prior, _ = wm.observe(d)
+    kl = wm.dynamics.kl(post, prior).detach()
+    assert float(kl[1, 0]) == 0.0
+    assert float(kl[0, 0]) > 0.0 and bool((kl[:, 1:] > 0).all())
+    assert torch.equal(prior["mean"][0, 0], torch.zeros_like(prior["mean"][0, 0]))
+    assert torch.equal(prior["std"][0, 0], torch.ones_like(prior["std"][0, 0]))

@@ -12,13 +12,14 @@ annealed symmetry stream, the action-smoothness penalty, and the config.
 Phases (the backbone's freezing, over these parameter groups):
 - ``pretrain`` — reward-free; world model on L_pred + β_dyn L_dyn + β_rep L_rep + γ L_vr;
   actor and critic on r_int of Eq. 17 (``exploration`` switch).
-- ``adapt_a`` (Opt A) — encoder q_phi and dynamics p_phi frozen (H_phi, g_phi, h_t's GRU,
-  decoder, continue head); the reward head learns from the frozen features (pretraining
-  has no reward); actor and critics re-initialised and trained on the extrinsic reward.
+- ``adapt_a`` (Opt A) — encoder q_phi (with h_t's GRU, which the posterior reads) and
+  dynamics p_phi (H_phi, g_phi, σ; decoder, continue head) frozen; the reward head learns
+  from the frozen features (pretraining has no reward); actor and critics re-initialised
+  and trained on the extrinsic reward.
 - ``adapt_b`` (Opt B) — q_phi frozen (trunk, slot init/predictor, slot attention,
-  posterior MLP); the dynamics group (H_phi with g_phi, the GRU, decoder, continue head)
-  fine-tuned at ``lr_dynamics_finetune`` = 1e-5; L_vr is skipped (it trains only q_phi);
-  actor re-initialised and trained.
+  posterior MLP, h_t's GRU); the dynamics group (H_phi with g_phi and σ; the decoder and
+  continue head, which do not feed q_phi) fine-tuned at ``lr_dynamics_finetune`` = 1e-5;
+  L_vr is skipped (it trains only q_phi); actor re-initialised and trained.
 - ``scratch`` / ``evaluate`` — as the backbone's.
 
 Action smoothness (Eq. 6 of the main paper is not available; the form used):
@@ -56,7 +57,10 @@ def smoothness_penalty(actions: torch.Tensor, lambda_s: float) -> torch.Tensor:
 
 class DreamSAC(DreamerAgent):
     name = "dreamsac"
-    version = "1"
+    # part of every stored result's key: bump when results would change. 2: imagination
+    # differentiable through the integrator (the actor's gradient), Opt B freezes h_t's
+    # GRU, no prior at a mid-episode chunk start.
+    version = "2"
 
     behavior_class = DreamSACBehavior
     resolve_config = staticmethod(resolve_config)

@@ -257,8 +257,9 @@ class HamiltonianDynamics(nn.Module):
 
     ``integrator`` is the default scheme ("euler" for world-model training in the paper's
     dual strategy, "leapfrog" for imagination; "symplectic_euler" also available). Each call
-    may override it. ``create_graph`` defaults to the grad mode: pass False in imagination
-    (no second derivatives needed). Under torch.no_grad() it is False anyway.
+    may override it. ``create_graph`` defaults to the grad mode: the derivatives of H are
+    then differentiable — world-model training needs that for H's parameters, imagination
+    for the actor's gradient through the rollout. Under torch.no_grad() it is False.
     """
 
     def __init__(self, action_dim: int, slot_dim: int = 64, spatial_dim: int = SPATIAL_DIM,

@@ -20,7 +20,9 @@ h_t) → Slot Attention (3 rounds) on the trunk's features of x_t → per-slot M
 Prior: p_phi(Z_t | Z_{t-1}, a_{t-1}) = N(Φ(Z_{t-1}, a_{t-1}), σ(Φ)) with Φ one step of the
 Hamiltonian integrator (Euler in world-model training, ``train_integrator``; leapfrog in
 imagination and open-loop prediction, ``imag_integrator``) and σ a per-coordinate head on
-the predicted mean. At an episode's first step the prior is N(0, I).
+the predicted mean. At an episode's first step the prior is N(0, I); at the first step
+of a replayed chunk that starts mid-episode (no previous Z is known) it is the detached
+posterior, so the KL terms are 0 there.
 In ``observe`` the prior of every step is computed from the *detached* posterior sample
 of the previous step, in one batched integrator call over B × T: L_dyn = KL[sg(q) || p]
 trains H_phi, g_phi and σ only; L_rep = KL[q || sg(p)] trains the encoder only (Eq. 19).
@@ -122,9 +124,12 @@ class SlotHamiltonianDynamics(nn.Module):
                 "slots": p.unsqueeze(0).expand(batch, -1, -1)}
 
     def posterior_parameters(self) -> list[nn.Parameter]:
-        mods = (self.predictor, self.pred_h, self.slot_attn, self.post_slot, self.post_h,
-                self.post_net)
-        return [self.slot_init] + [p for m in mods for p in m.parameters()]
+        """q_phi: the slot path and the recurrent history h_t it reads. The GRU belongs
+        here, not to the prior (which never reads h_t): fine-tuning it in adaptation B
+        would change q_phi, which Algorithm 1 freezes (only H_phi is fine-tuned)."""
+        mods = (self.gru_in, self.gru, self.predictor, self.pred_h, self.slot_attn,
+                self.post_slot, self.post_h, self.post_net)
+        return [self.initial_deter, self.slot_init] + [p for m in mods for p in m.parameters()]
 
     def kl(self, lhs: State, rhs: State) -> torch.Tensor:
         return gaussian_kl(lhs["mean"], lhs["std"], rhs["mean"], rhs["std"])
@@ -192,7 +197,8 @@ class SlotHamiltonianDynamics(nn.Module):
     def observe(self, embed: torch.Tensor, prev_action: torch.Tensor, is_first: torch.Tensor,
                 state: State | None = None) -> tuple[State, State]:
         b, t = embed.shape[:2]
-        if state is None:
+        fresh = state is None
+        if fresh:
             state = self.initial(b)
         k_all, v_all = self.slot_attn.keys_values(self._locs(embed))    # all frames at once
         ks, vs = k_all.unbind(1), v_all.unbind(1)     # one backward for all t (not T selects)
@@ -210,6 +216,15 @@ class SlotHamiltonianDynamics(nn.Module):
         first = is_first.to(torch.bool).view(b, t, 1, 1)
         mean = torch.where(first, torch.zeros_like(mean), mean)
         std = torch.where(first, torch.ones_like(std), std)
+        if fresh:
+            # a chunk that starts mid-episode has no previous Z: its first prior is unknown
+            # (Φ(0, a) would train H_phi at Z = 0 towards arbitrary posteriors). Set it to
+            # the detached posterior, so both KL terms are 0 there and train nothing.
+            unknown = ~first[:, :1]
+            mean = torch.cat([torch.where(unknown, post["mean"][:, :1].detach(), mean[:, :1]),
+                              mean[:, 1:]], 1)
+            std = torch.cat([torch.where(unknown, post["std"][:, :1].detach(), std[:, :1]),
+                             std[:, 1:]], 1)
         prior = {"deter": post["deter"], "z": mean, "mean": mean, "std": std,
                  "slots": post["slots"]}
         return post, prior
@@ -239,20 +254,29 @@ class SlotHamiltonianDynamics(nn.Module):
         (∂V/∂q, V, g_phi(q)) is carried in the state and reused by the next step (one
         derivative of V and one g_phi per step) and by :meth:`trajectory_energy`.
 
+        Under grad mode (the actor's update) the step is differentiable end to end: the
+        derivatives of H are built with ``create_graph``, so the actor's backward through
+        the trajectory carries every path from an action to later states — a → p through
+        the force g(q)a, p → q through ∂H/∂p, q → p through the force field ∂H/∂q (a
+        Hessian-vector product) — not only the direct kick. Under no_grad (acting,
+        evaluation) no graph is built.
+
         Without ``imag_noise`` the step is deterministic, so its ``std`` is 0 (the prior's
         std head is not evaluated)."""
         deter = self._recur(state, action)
         integrator = integrator or self.imag_integrator
         q, p = state["z"][..., :self.d], state["z"][..., self.d:]
+        differentiable = torch.is_grad_enabled()
         extra = {}
         if integrator == "leapfrog" and self.ham.separable:
             q1, p1, cache = _int.separable_leapfrog_step(
-                self.ham.H, self.ham.g, q, p, action, self.ham.dt, create_graph=False,
-                cache=state.get("leapfrog"))
+                self.ham.H, self.ham.g, q, p, action, self.ham.dt,
+                create_graph=differentiable, cache=state.get("leapfrog"))
             if self._carries_cache(integrator):
                 extra = self._cache_entries(cache)
         else:
-            q1, p1 = self.ham.step(q, p, action, integrator=integrator, create_graph=False)
+            q1, p1 = self.ham.step(q, p, action, integrator=integrator,
+                                   create_graph=differentiable)
         mean = torch.cat([q1, p1], -1)
         if self.imag_noise:
             std = self._std(self.prior_std(mean))
@@ -275,8 +299,10 @@ class SlotHamiltonianDynamics(nn.Module):
         if "potential" not in state:
             return self.energy(state)
         q, p = self.qp(state)
-        dv = (state["potential_grad"] * (q - q.detach())).sum((-1, -2))
-        return self.ham.H.kinetic(p) + state["potential"] + dv
+        # both detached: the expansion alone carries ∂V/∂q (V and ∂V/∂q may hold their
+        # graphs from a differentiable rollout; using them would count the path twice)
+        dv = (state["potential_grad"].detach() * (q - q.detach())).sum((-1, -2))
+        return self.ham.H.kinetic(p) + state["potential"].detach() + dv
 
 
 class SlotDecoder(nn.Module):
