@@ -16,13 +16,15 @@ Conventions
 - fp32 always, autocast off: ΔH (the intrinsic reward) is a difference of nearly equal
   numbers, and half precision destroys it. Inputs of other dtypes are cast to fp32.
 - The partial derivatives of H come from autograd.
-  ``create_graph=False`` (imagination, acting): they are constants. The step holds no
-  graph of H and costs one backward pass per derivative. Gradients still flow along the
-  explicit paths (the identity in q and p, and the force g(q) a), but not through ∂H:
-  a truncated Jacobian.
-  ``create_graph=True`` (world-model training): the derivatives stay differentiable, so a
-  loss on the next state reaches H's parameters (a second derivative). Keep this part
-  eager: torch.compile does not support double backward.
+  ``create_graph=False`` (acting, evaluation, Table 10's rollouts): they are constants.
+  The step holds no graph of H and costs one backward pass per derivative. Gradients
+  would flow only along the explicit paths (the identity in q and p, the force g(q) a),
+  not through ∂H: a truncated Jacobian — wrong for anything that backpropagates through
+  the rollout.
+  ``create_graph=True`` (world-model training, and the actor's imagination): the
+  derivatives stay differentiable, so a loss on the next state reaches H's parameters
+  and the earlier states and actions (second derivatives: Hessian-vector products in the
+  backward). Keep this part eager: torch.compile does not support double backward.
   Both work under ``torch.no_grad()``: grad mode is switched on locally, for the
   derivative only.
 - Separable H: any object with ``kinetic(p)`` and ``potential(q)``, and optionally an
