@@ -15,6 +15,7 @@ callers drop tasks that are incomplete for an agent (:func:`complete_tasks`).
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
@@ -36,6 +37,19 @@ def _rly():
 
 def _state(seed: int):
     return np.random.RandomState(seed)
+
+
+@contextlib.contextmanager
+def _seeded(seed: int):
+    """numpy's global generator seeded for the block, then restored. rliable's bootstraps
+    (1.2) draw from it whatever ``random_state`` says, so without this an interval
+    depends on what ran before it; restoring leaves the caller's generator untouched."""
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(saved)
 
 
 def family_of(env_id: str) -> str:
@@ -82,10 +96,11 @@ def cell_estimate(values: Sequence[float], reps: int = DEFAULT_REPS, seed: int =
     if x.size == 1:
         return Estimate(float(x[0]), None, None, 1)
     rly, _ = _rly()
-    point, ci = rly.get_interval_estimates({"a": x.reshape(-1, 1)},
-                                           lambda s: np.array([np.mean(s)]), reps=reps,
-                                           confidence_interval_size=CONFIDENCE,
-                                           random_state=_state(seed))
+    with _seeded(seed):
+        point, ci = rly.get_interval_estimates({"a": x.reshape(-1, 1)},
+                                               lambda s: np.array([np.mean(s)]), reps=reps,
+                                               confidence_interval_size=CONFIDENCE,
+                                               random_state=_state(seed))
     return Estimate(float(point["a"][0]), float(ci["a"][0, 0]), float(ci["a"][1, 0]),
                     int(x.size))
 
@@ -114,9 +129,10 @@ def iqm_estimates(matrices: Mapping[str, np.ndarray], reps: int = DEFAULT_REPS, 
         if m.shape[0] < 2:
             out[name] = Estimate(iqm(m), None, None, m.shape[0])
             continue
-        point, ci = rly.get_interval_estimates(
-            {name: m}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps,
-            confidence_interval_size=CONFIDENCE, random_state=_state(seed))
+        with _seeded(seed):
+            point, ci = rly.get_interval_estimates(
+                {name: m}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps,
+                confidence_interval_size=CONFIDENCE, random_state=_state(seed))
         out[name] = Estimate(float(point[name][0]), float(ci[name][0, 0]),
                              float(ci[name][1, 0]), m.shape[0])
     return out
@@ -127,15 +143,15 @@ def performance_profiles(matrices: Mapping[str, np.ndarray], taus: np.ndarray | 
     """(taus, profiles, cis): fraction of runs with normalised score > tau."""
     rly, _ = _rly()
     taus = np.linspace(0.0, 1.0, 41) if taus is None else np.asarray(taus)
-    np.random.seed(seed)  # rliable's profile bootstrap has no random_state argument
     mats = {k: np.asarray(v, dtype=float) for k, v in matrices.items() if np.size(v)}
     if not mats:
         return taus, {}, {}
     if min(m.shape[0] for m in mats.values()) < 2:
         prof = {k: np.array([np.mean(m > t) for t in taus]) for k, m in mats.items()}
         return taus, prof, None
-    prof, cis = rly.create_performance_profile(mats, taus, reps=reps,
-                                               confidence_interval_size=CONFIDENCE)
+    with _seeded(seed):   # the profile bootstrap has no random_state argument
+        prof, cis = rly.create_performance_profile(mats, taus, reps=reps,
+                                                   confidence_interval_size=CONFIDENCE)
     return taus, prof, cis
 
 
@@ -165,12 +181,10 @@ def probability_of_improvement(matrices: Mapping[str, np.ndarray], pairs: Sequen
         if min(mx.shape[0], my.shape[0]) < 2:
             out[key] = Estimate(p, None, None, min(mx.shape[0], my.shape[0]))
             continue
-        # the two-sample bootstrap also draws from numpy's global generator (despite
-        # random_state): without this, two renders of one table differed in the 3rd digit
-        np.random.seed(seed)
-        point, ci = rly.get_interval_estimates(
-            {key: [mx, my]}, lambda a, b: np.array([poi_fast(a, b)]),
-            reps=reps, confidence_interval_size=CONFIDENCE, random_state=_state(seed))
+        with _seeded(seed):
+            point, ci = rly.get_interval_estimates(
+                {key: [mx, my]}, lambda a, b: np.array([poi_fast(a, b)]),
+                reps=reps, confidence_interval_size=CONFIDENCE, random_state=_state(seed))
         out[key] = Estimate(float(point[key][0]), float(ci[key][0, 0]), float(ci[key][1, 0]),
                             min(mx.shape[0], my.shape[0]))
     return out

@@ -314,13 +314,23 @@ def test_config_overrides_are_distinct_jobs():
 def test_intervals_are_reproducible_whatever_the_global_rng():
     """Rendering a table twice from the same store must print the same intervals."""
     rng = np.random.default_rng(0)
-    m = {"a": rng.random((2, 4)), "b": rng.random((2, 4))}
-    outs = []
-    for disturb in (1, 7):
-        np.random.seed(disturb)
-        outs.append((S.probability_of_improvement(m, [("a", "b")], reps=300),
-                     S.iqm_estimates(m, reps=300), S.cell_estimate([1.0, 2.0, 4.0], reps=300)))
-    assert outs[0] == outs[1]
+    m = {"a": rng.random((5, 4)), "b": rng.random((5, 4))}     # 5 seeds: intervals are not
+    calls = {                                                   # just the [min, max] of 2
+        "poi": lambda: S.probability_of_improvement(m, [("a", "b")], reps=300),
+        "iqm": lambda: S.iqm_estimates(m, reps=300),
+        "cell": lambda: S.cell_estimate([1.0, 2.0, 4.0, 8.0, 3.0], reps=300),
+        "profiles": lambda: S.performance_profiles(m, reps=300)[2]["a"].tolist(),
+    }
+    for name, call in calls.items():      # each on its own: none may rely on another's seeding
+        outs = []
+        for disturb in (1, 7):
+            np.random.seed(disturb)
+            outs.append(call())
+            # and the caller's generator is left as it was
+            after = np.random.random()
+            np.random.seed(disturb)
+            assert after == np.random.random(), name
+        assert outs[0] == outs[1], name
 
 
 def test_integrator_report_on_a_separable_model():
