@@ -166,6 +166,16 @@ def test_eval_seeds_are_canonical():
         ood_suite.eval_seeds("OOD/ReacherHard-Train-v0", 0)
 
 
+def test_eval_seeds_ignore_the_module_prefix():
+    # gym.make("ood_suite:OOD/...") is the same env: the same seeds, derived as BENCHMARK.md says
+    import zlib
+    bare = "OOD/ReacherHard-UnseenView-v0"
+    s = ood_suite.eval_seeds(bare, 10)
+    assert ood_suite.eval_seeds(f"ood_suite:{bare}", 10) == s
+    state = np.random.SeedSequence([20260101, zlib.crc32(bare.encode())]).generate_state(10)
+    assert s == [int(v) for v in state]
+
+
 # ---- bad input: a clear error, never a silent wrong env -------------------------------
 def test_unknown_id_suggests_near_ones():
     with pytest.raises(gym.error.NameNotFound, match="ReacherHard-Train"):
