@@ -5,12 +5,14 @@ evaluator's local or Ray backend; measurement jobs in fresh local processes), th
 ``docs/leaderboard/<table>.md`` and its figure(s). ``all`` does every table and writes
 ``LEADERBOARD.md``. ``--no-run`` renders from what is stored (missing cells say so).
 
-Exit codes: 0 rendered (cells may be missing), 1 some job failed, 2 bad input.
+Exit codes: 0 rendered (cells may be missing), 1 some job failed, 2 bad input, 130
+stopped by SIGTERM (the running jobs checkpointed; the same command resumes).
 """
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 import sys
 import time
 from typing import Sequence
@@ -62,11 +64,14 @@ def run_table(name: str, ctx, *, run: bool, backend_factory=None, executor=None,
     from leaderboard import grid
     mod = module(name)
     counts = {"jobs": 0, "ran": 0, "skipped": 0, "failed": 0, "measurements": 0,
-              "measured": 0, "measurement_failed": 0, "unavailable_cells": 0}
+              "measured": 0, "measurement_failed": 0, "unavailable_cells": 0,
+              "code_versions": {}}
+    versions = counts["code_versions"]     # agent (or measurement kind) -> code version
     resolved = []
     if hasattr(mod, "cells"):
         resolved = grid.resolve_cells(mod.cells(ctx), ctx.budget, ctx.seeds, ctx.extra)
         counts["unavailable_cells"] = sum(1 for r in resolved if r.reason)
+        versions.update((j.spec.agent, j.code_version) for j in grid.all_jobs(resolved))
         if run:
             c = grid.run_missing(resolved, ctx.store,
                                  backend_factory() if backend_factory else None,
@@ -86,6 +91,11 @@ def run_table(name: str, ctx, *, run: bool, backend_factory=None, executor=None,
     if hasattr(mod, "measurements"):
         meas = mod.measurements(ctx, resolved) if name == "table10" else mod.measurements(ctx)
         counts["measurements"] = len(meas)
+        if meas:
+            versions["measurement jobs"] = f"leaderboard {grid.LEADERBOARD_VERSION}"
+        from ood_suite.evaluator import protocols as P
+        versions.update((a, P.code_version(grid.agent_class(a))) for m in meas
+                        for a in m.requires if grid.agent_unavailable(a) is None)
         if run:
             mc = grid.run_measurements(meas, ctx.mstore, executor=executor)
             counts["measured"], counts["measurement_failed"] = mc["ran"], mc["failed"]
@@ -108,7 +118,27 @@ def with_figures(out, md_path: str) -> str:
     return out.markdown + ("\n" + imgs + "\n" if imgs else "")
 
 
-def banner(budget: str, tasks, seeds, render_only=()) -> str:
+def git_stamp(exclude: Sequence[str] = ()) -> str:
+    """The checkout's commit (short hash), with ' + uncommitted changes' when a tracked file
+    differs from it (the generated outputs ``exclude`` aside); 'unknown' without git."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    skip = [f":(exclude){r}" for r in (os.path.relpath(os.path.abspath(p), root)
+                                       for p in exclude) if not r.startswith("..")]
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
+                              check=True, timeout=60).stdout.strip()
+    try:
+        head = git("rev-parse", "--short", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", ".", *skip)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + (" + uncommitted changes" if dirty else "")
+
+
+def banner(budget: str, tasks, seeds, render_only=(), *, overrides=(), commit="unknown",
+           versions=None) -> str:
+    from leaderboard import render as R
     lines = []
     if budget != "paper":
         lines.append(f"> **Budget `{budget}`: these numbers are NOT comparable with the "
@@ -119,15 +149,26 @@ def banner(budget: str, tasks, seeds, render_only=()) -> str:
                         else "is far below the paper's (Table 7: 2·10⁶ + 5·10⁵ steps).")
                      + " The paper's printed values sit in their own 'seed' columns; they "
                        "are never ours.")
+    if overrides:
+        lines.append(f"> **Overrides:** {R.fmt_overrides(overrides)} for every job: not the "
+                     f"plain `{budget}` budget (they change the job keys).")
     if tasks:
         lines.append(f"> **Subset:** Table 2 and its aggregates cover only the OOD envs of "
                      f"{', '.join(tasks)} — not every env of the catalog.")
     if render_only:
         lines.append(f"> **Not run in this invocation:** {', '.join(render_only)} rendered "
                      f"from what the results store already held (their other cells read "
-                     f"'missing (not run yet)').")
+                     f"'— missing (… not run yet)').")
+    caveat = R.interval_caveat(len(seeds))
     lines.append(f"> Seeds: {', '.join(map(str, seeds))}. Intervals: 95 % stratified "
-                 f"bootstrap (rliable). Missing cells read '— missing (why)', never 0.")
+                 f"bootstrap (rliable)" + (f"; {caveat[0].lower()}{caveat[1:]}" if caveat
+                                           else ".")
+                 + " Missing cells read '— missing (why)', never 0.")
+    code = f"> Code: git `{commit}`"
+    if versions:
+        code += "; code versions: " + ", ".join(f"`{k}` ({v})"
+                                                 for k, v in sorted(versions.items()))
+    lines.append(code + ".")
     return "\n>\n".join(lines) + "\n"
 
 
@@ -163,6 +204,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except StoreError as e:
         print(f"leaderboard: {e}", file=sys.stderr)
         return 2
+    lb = a.leaderboard or ("LEADERBOARD.md" if "all" in a.tables else None)
+    commit = git_stamp([a.out_dir] + ([lb] if lb else []))   # before any output is written
     lock = FileLock(os.path.abspath(results) + ".lock")
     if not a.no_run and not lock.acquire(timeout=0):
         print(f"leaderboard: another ood-eval / leaderboard is writing {results}; wait for "
@@ -175,17 +218,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     ctx.backend_kw = {"backend_name": a.backend, "workers": a.workers,
                       "ray_address": a.ray_address}
     t0 = time.time()
-    outs, log, failed = [], [], 0
+    outs, log, failed, versions = [], [], 0, {}
     try:
         for n in names:
             t = time.time()
             out, c = run_table(n, ctx, run=not (a.no_run or n in a.render_only),
                                progress=a.progress)
             failed += c["failed"] + c["measurement_failed"]
+            versions.update(c["code_versions"])
             md_path = os.path.join(a.out_dir, f"{n}.md")
             os.makedirs(a.out_dir, exist_ok=True)
             with open(md_path, "w") as f:
-                f.write(banner(a.budget, a.tasks if n == "table2" else None, seeds) + "\n"
+                f.write(banner(a.budget, a.tasks if n == "table2" else None, seeds,
+                               [n] if n in a.render_only else (), overrides=extra,
+                               commit=commit, versions=c["code_versions"]) + "\n"
                         + with_figures(out, md_path))
             line = (f"{n}: {c['jobs']} jobs ({c['ran']} run now, {c['skipped']} already done, "
                     f"{c['failed']} failed, {c['unavailable_cells']} cells unavailable), "
@@ -206,18 +252,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             lock.release()
         mstore.close()
         store.close()
-    lb = a.leaderboard or ("LEADERBOARD.md" if "all" in a.tables else None)
     if lb:
-        write_leaderboard(lb, outs, a, seeds, log, time.time() - t0, argv)
+        write_leaderboard(lb, outs, a, seeds, log, time.time() - t0, argv, extra=extra,
+                          commit=commit, versions=versions)
         print(f"leaderboard: wrote {lb}", file=sys.stderr)
     return 1 if failed else 0
 
 
-def write_leaderboard(path: str, outs, a, seeds, log, wall_s: float, argv) -> None:
+def write_leaderboard(path: str, outs, a, seeds, log, wall_s: float, argv, *, extra=(),
+                      commit: str = "unknown", versions=None) -> None:
     cmd = "python -m leaderboard " + " ".join(argv if argv is not None else sys.argv[1:])
     parts = ["# Leaderboard", "",
              "<!-- generated by `python -m leaderboard all ...` (leaderboard/); do not edit -->",
-             "", banner(a.budget, a.tasks, seeds, a.render_only),
+             "", banner(a.budget, a.tasks, seeds, a.render_only, overrides=extra,
+                        commit=commit, versions=versions),
              "## How to regenerate", "",
              "This file (exactly as committed):", "", "```", cmd, "```", "",
              "CPU budget (local process pool; one job is ≈ 6 h of a 2-core machine, so "

@@ -10,6 +10,10 @@ from leaderboard import stats as S
 from leaderboard.grid import CellResult, ResolvedCell, read_cell
 
 
+#: dm_control's episode: 1000 control steps of reward <= 1 (stats.normalise's divisor)
+DMC_MAX = 1000
+
+
 @dataclass
 class Context:
     budget: str
@@ -32,18 +36,26 @@ def estimate(cr: CellResult, ctx: Context) -> S.Estimate | None:
     return S.cell_estimate(cr.done_values, reps=ctx.reps)
 
 
+#: why a seed has no value, by its status
+_WHY = {"missing": "not run yet", "running": "running / interrupted", "failed": "failed",
+        "done": "done without the metric"}
+
+
 def missing_reason(cr: CellResult) -> str:
+    """Why seeds are missing, from the seeds without a value only: '1 of 2 seeds not run
+    yet', '2 of 2 seeds failed: <error>' (several statuses: joined with '; ')."""
     rc = cr.resolved
     if rc.reason:
         return rc.reason
-    st = cr.statuses
-    if any(s == "failed" for s in st):
-        return f"{st.count('failed')} failed: {cr.errors[0] if cr.errors else '?'}"
-    if all(s == "missing" for s in st):
-        return "not run yet"
-    if any(s == "running" for s in st):
-        return "running / interrupted"
-    return "no metric in the stored result"
+    n = len(cr.statuses)
+    gone = [s for s, v in zip(cr.statuses, cr.values) if v is None]
+    parts = []
+    for status, why in _WHY.items():
+        k = gone.count(status)
+        if k:
+            parts.append(f"{k} of {n} seed{'s' if n > 1 else ''} {why}"
+                         + (f": {cr.errors[0]}" if status == "failed" and cr.errors else ""))
+    return "; ".join(parts) or "no missing seed"
 
 
 def cell_text(cr: CellResult, ctx: Context, digits: int = 1) -> str:
@@ -74,16 +86,63 @@ def paper_lookup(table: str, **match: Any) -> Mapping[str, Any] | None:
     return None
 
 
-def describe_cells(resolved: Sequence[ResolvedCell]) -> list[str]:
-    """One line per distinct (agent, protocol, overrides) of the grid, for the header."""
-    seen, lines = set(), []
+def short_env(env_id: str) -> str:
+    return env_id.removeprefix("OOD/").removesuffix("-v0")
+
+
+def describe_cells(resolved: Sequence[ResolvedCell], extra: Sequence[tuple[str, Any]] = (),
+                   envs: bool = False) -> list[str]:
+    """One line per distinct (agent, protocol, overrides) of the grid, for the header;
+    ``extra``: the --set overrides (every job); ``envs``: name the envs each runs on (when
+    the table's envs are its columns, not its rows)."""
+    on: dict[tuple, list[str]] = {}
     for rc in resolved:
         c = rc.cell
-        key = (c.col, c.agent, rc.protocol or c.protocol, repr(c.overrides))
-        if key in seen:
-            continue
-        seen.add(key)
-        ov = ", ".join(f"{k}={v}" for k, v in c.overrides) or "defaults"
-        lines.append(f"`{c.agent}` ({rc.protocol or c.protocol or 'its default protocol'}; "
-                     f"{ov})")
+        key = (c.agent, rc.protocol or c.protocol, tuple(c.overrides))
+        if c.env not in on.setdefault(key, []):
+            on[key].append(c.env)
+    lines = []
+    for (agent, proto, overrides), env_ids in on.items():
+        ov = ", ".join(f"{k}={v}" for k, v in (*extra, *overrides)) or "defaults"
+        lines.append(f"`{agent}` ({proto or 'its default protocol'}; {ov})"
+                     + (f" on {', '.join(map(short_env, env_ids))}" if envs else ""))
     return lines
+
+
+def dmc_caps(resolved: Sequence[ResolvedCell]) -> list[tuple[int, int, int]]:
+    """(largest return, episode_steps, action_repeat) of the DMC jobs whose episodes are
+    capped below dm_control's 1000 control steps (at most 1 reward per control step;
+    ``episode_steps`` counts agent steps of ``action_repeat`` control steps), sorted."""
+    import inspect
+    from ood_suite.envs.dmc import DMCEnv
+    repeat = inspect.signature(DMCEnv).parameters["action_repeat"].default
+    out = set()
+    for rc in resolved:
+        for j in rc.jobs:
+            steps = j.config.get("episode_steps")
+            if not steps or S.family_of(j.spec.env_id) == "fetch":
+                continue
+            ar = int((j.config.get("env_kwargs") or {}).get("action_repeat", repeat))
+            if int(steps) * ar < DMC_MAX:
+                out.add((int(steps) * ar, int(steps), ar))
+    return sorted(out)
+
+
+def dmc_scale(resolved: Sequence[ResolvedCell]) -> str:
+    """The range of a DMC return cell: '0–1000', or the real maximum under a cap."""
+    caps = dmc_caps(resolved)
+    if not caps:
+        return f"0–{DMC_MAX}"
+    return (" / ".join(f"0–{m}" for m, _, _ in caps) + f", not 0–{DMC_MAX}: episodes capped "
+            f"at " + " / ".join(f"{s} agent steps × action repeat {ar}" for _, s, ar in caps)
+            + ", reward ≤ 1 per control step")
+
+
+def capped_normalised_note(resolved: Sequence[ResolvedCell]) -> str | None:
+    """For the across-task text: normalise() still divides by 1000 under a cap."""
+    caps = dmc_caps(resolved)
+    if not caps:
+        return None
+    return (f"DMC returns are {dmc_scale(resolved)}; normalisation still divides by "
+            f"{DMC_MAX}, so normalised DMC scores top out at "
+            + " / ".join(f"{m / DMC_MAX:g}" for m, _, _ in caps) + ", not 1.")

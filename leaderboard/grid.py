@@ -224,6 +224,9 @@ class Measurement:
     config: Mapping[str, Any] = field(default_factory=dict)
     requires: tuple[str, ...] = ()             # agents that must be installed
     blocked: str | None = None                 # another reason it cannot run yet
+    #: passed to ``func`` with ``config`` but not hashed (paths: a moved checkout keeps
+    #: its done measurements)
+    runtime: Mapping[str, Any] = field(default_factory=dict)
 
     def unavailable(self) -> str | None:
         if self.blocked:
@@ -250,6 +253,11 @@ class Measurement:
     def key(self) -> tuple:
         return (self.table, self.name, self.budget, int(self.seed), self.code_version,
                 self.config_hash)
+
+    @property
+    def run_config(self) -> dict[str, Any]:
+        """What ``func`` gets: ``config`` and ``runtime``."""
+        return {**self.config, **self.runtime}
 
 
 class MeasurementStore:
@@ -344,10 +352,10 @@ def run_measurements(measurements: Sequence[Measurement], mstore: MeasurementSto
         if row is not None and row["status"] == "done" and not force:
             skipped += 1
             continue
-        mstore.mark_running(m.key, m.config)
+        mstore.mark_running(m.key, m.run_config)
         ran += 1
         try:
-            mstore.mark_done(m.key, executor(m.func, m.config))
+            mstore.mark_done(m.key, executor(m.func, m.run_config))
         except Exception as e:
             failed += 1
             mstore.mark_failed(m.key, str(e))

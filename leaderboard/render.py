@@ -6,7 +6,8 @@ Rules every table follows:
   it is the seed's and which section the value comes from; where the seed prints nothing
   the cell says so;
 - a cell with no done result says ``missing`` and why — never 0;
-- the header of every table gives the budget, the seeds and what the interval is.
+- the header of every table gives the budget, its ``--set`` overrides, the seeds and what
+  the interval is (and what it is worth with few seeds).
 """
 from __future__ import annotations
 
@@ -71,15 +72,41 @@ def markdown_table(headers: Sequence[str], rows: Iterable[Sequence[str]]) -> str
     return "\n".join(out)
 
 
-def header(title: str, budget: str, seeds: Sequence[int], extra: Sequence[str] = ()) -> str:
-    lines = [f"### {title}", "",
-             f"**Budget `{budget}`, seeds {', '.join(map(str, seeds))} "
-             f"(n = {len(seeds)} per cell).** Ours: mean over seeds and a 95 % "
-             f"stratified-bootstrap interval (rliable) in brackets; \"no CI\" with one "
-             f"seed. Seed columns: the values the DreamSAC supplementary prints "
-             f"(leaderboard/paper_values.json), never ours."]
-    lines += [f"{x}" for x in extra]
-    return "\n".join(lines) + "\n"
+#: below this many seeds the bootstrap interval is read as a range, not a 95 % CI
+FEW_SEEDS = 5
+
+
+def interval_caveat(n: int) -> str:
+    """What the interval is worth at ``n`` seeds ('' from :data:`FEW_SEEDS` on)."""
+    if n >= FEW_SEEDS or n < 2:
+        return ""
+    return (f"With n < {FEW_SEEDS} seeds the interval is at most the range of the seeds "
+            f"(with 2 seeds exactly [min, max]) and under-covers: read it as a range, not "
+            f"as a 95 % confidence interval.")
+
+
+def fmt_overrides(overrides: Sequence[tuple[str, Any]]) -> str:
+    """``--set`` overrides as the headers show them ('' when there are none)."""
+    return " ".join(f"`--set {k}={v if isinstance(v, str) else json.dumps(v)}`"
+                    for k, v in overrides)
+
+
+def header(title: str, budget: str, seeds: Sequence[int], extra: Sequence[str] = (),
+           overrides: Sequence[tuple[str, Any]] = (), ours: str | None = None) -> str:
+    """``overrides``: the ``--set`` ones (every job); ``ours``: what our numbers are, when
+    they are not a mean over ``seeds`` with an interval."""
+    ov = fmt_overrides(overrides)
+    head = f"**Budget `{budget}`" + (f" with {ov} for every job" if ov else "")
+    if ours is None:
+        head += (f", seeds {', '.join(map(str, seeds))} (n = {len(seeds)} per cell).** Ours: "
+                 f"mean over seeds and a 95 % stratified-bootstrap interval (rliable) in "
+                 f"brackets; \"no CI\" with one seed. ")
+        head += (interval_caveat(len(seeds)) + " ") if interval_caveat(len(seeds)) else ""
+    else:
+        head += f".** Ours: {ours} "
+    head += ("Seed columns: the values the DreamSAC supplementary prints "
+             "(leaderboard/paper_values.json), never ours.")
+    return "\n".join([f"### {title}", "", head, *extra]) + "\n"
 
 
 @dataclass

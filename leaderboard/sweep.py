@@ -10,7 +10,7 @@ from typing import Any, Sequence
 
 from leaderboard import render as R
 from leaderboard import stats as S
-from leaderboard.common import Context, cell_text, describe_cells, estimate, read_all
+from leaderboard.common import Context, cell_text, describe_cells, dmc_scale, estimate, read_all
 from leaderboard.grid import Cell
 
 
@@ -59,9 +59,11 @@ def render(ctx: Context, resolved, *, name: str, title: str, rows: Sequence[Row]
             fig_ours.append(estimate(cr, ctx))
             fig_paper.append(entry["value"] if entry else None)
         body.append(line)
-    extra = ["Cells: mean return of the evaluation episodes (DMC scale 0–1000). Grid: "
-             + "; ".join(describe_cells(resolved)) + "."] + list(notes)
-    md = R.header(title, ctx.budget, ctx.seeds, extra) + "\n" + R.markdown_table(headers, body)
+    extra = [f"Cells: mean return of the evaluation episodes (DMC scale {dmc_scale(resolved)})."
+             f" Grid: " + "; ".join(describe_cells(resolved, ctx.extra, envs=True)) + "."
+             ] + list(notes)
+    md = (R.header(title, ctx.budget, ctx.seeds, extra, ctx.extra) + "\n"
+          + R.markdown_table(headers, body))
     fig = R.bar_figure(ctx.fig(f"{name}.png"), f"{title} (budget {ctx.budget})",
                        [s.replace("\n", " · ") for s in fig_labels], fig_ours, fig_paper,
                        ylabel="return")

@@ -2,21 +2,23 @@
 
 Two parts, both with the usual resume rule:
 
-1. an evaluator job that pre-trains the model: ``dreamsac`` on
-   ``OOD/AcrobotSwingup-Train-v0`` under ``zeroshot-a`` (seed 0 of the table's seeds —
-   each seed is one model);
-2. one measurement job per model: it loads the job's last good checkpoint, records
-   ``episodes`` rollouts of ``horizon + 1`` frames from the env (random actions for the
-   prediction MSE, zero actions for the energy drift) and asks the agent, once per
-   integrator, for ``integrator_report(frames, actions, integrator, horizon)`` →
-   ``{"mse": ..., "sigma_h": ...}``: the open-loop prediction MSE of the frames over the
-   horizon from the first posterior state, and σ_H, the standard deviation of H_φ(z_t)
-   along the model's own zero-action rollout. An agent may provide that method itself;
-   otherwise :func:`integrator_report` here computes it from the DreamSAC world model
-   (``wm.embed``, ``wm.dynamics.observe`` / ``img_step(..., integrator)`` / ``energy`` /
-   ``feat``, ``wm.decoder``), in the model's image scale (obs/255 − 0.5).
+1. one evaluator job per seed of the table's seeds that pre-trains a model: ``dreamsac``
+   on ``OOD/AcrobotSwingup-Train-v0`` under ``zeroshot-a`` (each seed is one model);
+2. one measurement job per model (its config hash covers the model job's key, not the
+   job's directory: a moved checkout keeps its measurements): it loads the job's last
+   good checkpoint, records ``episodes`` rollouts of ``horizon + 1`` frames from the env
+   (random actions for the prediction MSE, zero actions for the energy drift) and asks
+   the agent, once per integrator, for ``integrator_report(frames, actions, integrator,
+   horizon)`` → ``{"mse": ..., "sigma_h": ...}``: the open-loop prediction MSE of the
+   frames over the horizon from the first posterior state, and σ_H, the standard
+   deviation of H_φ(z_t) along the model's own zero-action rollout. An agent may provide
+   that method itself; otherwise :func:`integrator_report` here computes it from the
+   DreamSAC world model (``wm.embed``, ``wm.dynamics.observe`` / ``img_step(...,
+   integrator)`` / ``energy`` / ``feat``, ``wm.decoder``), in the model's image scale
+   (obs/255 − 0.5).
 
-Cells: mean over models (seeds) with a 95 % stratified-bootstrap interval.
+Cells: mean over models (seeds) with a 95 % stratified-bootstrap interval (at most the
+range of the models with fewer than 5 seeds; the header says so).
 """
 from __future__ import annotations
 
@@ -66,13 +68,13 @@ def measurements(ctx: Context, resolved) -> list[Measurement]:
                             ctx.budget, s, {}, (), rc.reason) for s in ctx.seeds]
     out = []
     for job in rc.jobs:
-        cfg = {"job_key": job.key_str, "job_dir": os.path.abspath(
-                   os.path.join(ctx.runs_dir, "jobs", job.dirname)),
-               "env": ENV, "horizon": HORIZON, "episodes": EPISODES.get(ctx.budget, 2),
-               "seed": job.spec.seed, "integrators": [k for _, k in INTEGRATORS]}
+        cfg = {"job_key": job.key_str, "env": ENV, "horizon": HORIZON,
+               "episodes": EPISODES.get(ctx.budget, 2), "seed": job.spec.seed,
+               "integrators": [k for _, k in INTEGRATORS]}
+        where = {"job_dir": os.path.abspath(os.path.join(ctx.runs_dir, "jobs", job.dirname))}
         out.append(Measurement(NAME, f"integrators-s{job.spec.seed}",
                                "leaderboard.table10:measure", ctx.budget, job.spec.seed,
-                               cfg, (AGENT,), _blocked(rc, ctx, job)))
+                               cfg, (AGENT,), _blocked(rc, ctx, job), where))
     return out
 
 
@@ -135,7 +137,9 @@ def integrator_report(agent, frames, actions, *, integrator: str, horizon: int
     img = torch.as_tensor(np.asarray(frames), device=dev).to(torch.float32) / 255.0 - 0.5
     act = torch.as_tensor(np.asarray(actions), dtype=torch.float32, device=dev)
     n = img.shape[0]
-    with torch.enable_grad():   # the integrators differentiate H_phi
+    # no_grad: a measurement, nothing backpropagates (the integrators switch grad mode
+    # on locally for H_phi's derivatives, and build no graph of them)
+    with torch.no_grad():
         embed = wm.embed(img[:, 0]).detach()
         # the posterior mean, not a sample: every integrator starts from the same state
         state = wm.dynamics.obs_step(wm.dynamics.initial(n), torch.zeros_like(act[:, 0]),
@@ -193,7 +197,8 @@ def render(ctx: Context, resolved, measurements_: list[Measurement]) -> R.TableO
              f"(`{ENV}`, zeroshot-a stopped after the reward-free pretraining: "
              f"adapt_steps=0), {EPISODES.get(ctx.budget, 2)} rollouts of H = "
              f"{HORIZON} steps per measurement; interval over models."]
-    md = R.header(TITLE, ctx.budget, ctx.seeds, extra) + "\n" + R.markdown_table(headers, body)
+    md = (R.header(TITLE, ctx.budget, ctx.seeds, extra, ctx.extra) + "\n"
+          + R.markdown_table(headers, body))
     figs = [R.bar_figure(ctx.fig(f"{NAME}.png"), f"{TITLE} (budget {ctx.budget})", labels,
                          ours, paper, ylabel="value (lower is better)")]
     if curves:

@@ -155,7 +155,15 @@ def render(ctx: Context, measurements_: list[Measurement]) -> R.TableOutput:
              f"{machine}, batch = the budget's; the seed used one NVIDIA A100 and its paper "
              f"budget, so only the ratios are comparable, and loosely. Memory here is CPU "
              f"RSS unless the agents ran on a GPU (see 'ours, absolute')."]
-    md = R.header(TITLE, ctx.budget, [m.seed], extra) + "\n" + R.markdown_table(headers, body)
+    if ctx.extra:
+        extra.append(f"The --set overrides ({R.fmt_overrides(ctx.extra)}) do not reach this "
+                     f"measurement: each agent runs its own default_config(budget).")
+    what = ("one side-by-side measurement, not a mean over seeds — one run (seed "
+            f"{m.seed}) measures every agent, one after the other; a ratio is the agent's "
+            "median time per update (its peak memory) over DreamerV3's in that same run, "
+            "with no interval.")
+    md = (R.header(TITLE, ctx.budget, [m.seed], extra, ours=what) + "\n"
+          + R.markdown_table(headers, body))
     labels, ours, paper = [], [], []
     from leaderboard.stats import Estimate
     for a in AGENTS:

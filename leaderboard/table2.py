@@ -16,7 +16,8 @@ import numpy as np
 
 from leaderboard import render as R
 from leaderboard import stats as S
-from leaderboard.common import Context, cell_text, describe_cells, paper_lookup, read_all
+from leaderboard.common import (Context, capped_normalised_note, cell_text, describe_cells,
+                               dmc_scale, paper_lookup, read_all)
 from leaderboard.grid import Cell
 
 NAME = "table2"
@@ -59,9 +60,12 @@ def _matrices(ctx, results, envs):
     return mats, why
 
 
-def across_tasks(ctx: Context, results, envs) -> tuple[str, list[str], dict]:
+def across_tasks(ctx: Context, results, envs, resolved=()) -> tuple[str, list[str], dict]:
     mats, why = _matrices(ctx, results, envs)
     lines = ["#### Across tasks (normalised: DMC return / 1000, Fetch success rate)", ""]
+    cap = capped_normalised_note(resolved)
+    if cap:
+        lines.append(f"- {cap}")
     figs: list[str] = []
     summary: dict = {"excluded_agents": why}
     for col, reason in why.items():
@@ -122,9 +126,10 @@ def render(ctx: Context, resolved) -> R.TableOutput:
     scope = (f"Rows restricted to the task(s) {', '.join(ctx.tasks)} of the catalog "
              f"({len(envs)} of {len(ood_envs())} OOD envs)." if ctx.tasks else
              f"All {len(envs)} OOD envs of the catalog.")
-    extra = [f"Cells: DMC return (0–1000), Fetch success rate (0–1). {scope} Agents: "
-             + "; ".join(describe_cells(resolved)) + "."]
-    md = R.header(TITLE, ctx.budget, ctx.seeds, extra) + "\n" + R.markdown_table(headers, rows)
-    agg, figs, summary = across_tasks(ctx, results, envs)
+    extra = [f"Cells: DMC return ({dmc_scale(resolved)}), Fetch success rate (0–1). {scope} "
+             f"Agents: " + "; ".join(describe_cells(resolved, ctx.extra)) + "."]
+    md = (R.header(TITLE, ctx.budget, ctx.seeds, extra, ctx.extra) + "\n"
+          + R.markdown_table(headers, rows))
+    agg, figs, summary = across_tasks(ctx, results, envs, resolved)
     md += "\n\n" + agg
     return R.TableOutput(NAME, md, figs, summary)

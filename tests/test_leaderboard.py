@@ -102,13 +102,22 @@ def _done(store, job, ret, success=None):
                                           "episodes": 2}, "phases": []})
 
 
+#: the fixture's DMC return per agent: OFFSET + 100 + 100 * seed (dreamsac 300 / 400, ...)
+OFFSET = {"dreamsac": 200.0, "oracle": 500.0}
+
+
+def _fetch_success(agent, seed):
+    return (0.9 + 0.1 * seed) if agent == "oracle" else (0.25 + 0.5 * seed)
+
+
 @pytest.fixture(scope="module")
 def fixture(tmp_path_factory):
     """Every table's grid at the smoke budget, written through ResultsStore's API.
 
-    Values: return 100 for seed 0 and 200 for seed 1 (mean 150), Fetch success 0.25 /
-    0.75; left out on purpose: Table 2's oracle on ReacherHard-UnseenGoal (no row) and
-    Table 5's tau=0.5 (a failed row)."""
+    Values: return 100 for seed 0 and 200 for seed 1 (mean 150), plus OFFSET for dreamsac
+    (300 / 400) and the oracle (600 / 700); Fetch success 0.25 / 0.75, the oracle's 0.9 /
+    1.0 (above every other agent's on every env). Left out on purpose: Table 2's oracle on
+    ReacherHard-UnseenGoal (no row) and Table 5's tau=0.5 (a failed row)."""
     d = tmp_path_factory.mktemp("lb")
     store = ResultsStore(str(d / "results.sqlite"))
     ctx = Context("smoke", SEEDS, store, grid.MeasurementStore(store), str(d / "results.sqlite"),
@@ -131,8 +140,9 @@ def fixture(tmp_path_factory):
                     store.mark_failed(job.key, "Traceback ...\nRuntimeError: boom")
                     continue
                 fetch = "Fetch" in job.spec.env_id
-                _done(store, job, 100.0 + 100.0 * job.spec.seed,
-                      (0.25 + 0.5 * job.spec.seed) if fetch else None)
+                agent, seed = job.spec.agent, job.spec.seed
+                _done(store, job, OFFSET.get(agent, 0.0) + 100.0 + 100.0 * seed,
+                      _fetch_success(agent, seed) if fetch else None)
     # measurement rows (Tables 10 and 11), through the measurement store's API
     for m in table10.measurements(ctx, resolved["table10"]):
         assert m.unavailable() is None
@@ -192,17 +202,18 @@ def test_every_table_renders_from_the_fixture_store(rendered):
             assert os.path.getsize(f) > 1000 and f.endswith(".png")
     t2 = outs["table2"].markdown
     row = next(l for l in t2.splitlines() if l.startswith("| OOD/ReacherHard-UnseenView-v0"))
-    assert row.count("150.0 [") == 3                  # ours: mean of 100 and 200, with a CI
+    # ours: mean of the two seeds, with a CI, per agent
+    assert [c.split(" [")[0] for c in row.split(" | ")[1::2]] == ["150.0", "350.0", "650.0"]
     assert "≈ 954 (§8.1" in row and "≈ 321 (§8.1" in row   # the seed's, in seed columns
     fetch = next(l for l in t2.splitlines() if l.startswith("| OOD/FetchReach-UnseenGoal-v0"))
-    assert "0.50 [" in fetch and "success rate" in fetch
+    assert fetch.count("0.50 [") == 2 and "0.95 [" in fetch and "success rate" in fetch
     # rows come from the catalog
     from leaderboard.table2 import ood_envs
     assert len([l for l in t2.splitlines() if l.startswith("| OOD/")]) == len(
         ood_envs(["ReacherHard", "FetchReach"])) == 8
     assert "IQM" in t2 and "P(X > Y)" in t2
     t5 = outs["table5"].markdown
-    assert "| tau=0.2 | 150.0 [" in t5 and "245.3 (Table 5" in t5
+    assert "| tau=0.2 | 350.0 [" in t5 and "245.3 (Table 5" in t5
     t9 = outs["table9"].markdown
     assert "306.5 (§9.3 text)" in t9 and "967.43 (Table 9)" in t9
     assert "seed version 1" in t9 and "seed version 2" in t9
@@ -216,6 +227,46 @@ def test_every_table_renders_from_the_fixture_store(rendered):
     assert all(os.path.getsize(f) > 5000 for f in outs["table10"].figures)
     t11 = outs["table11"].markdown
     assert "| DreamSAC | 1.50× |" in t11 and "1.20×" in t11 and "1.35 (Table 11" in t11
+    # one measured ratio: no claim of a mean over seeds or an interval
+    assert "one side-by-side measurement" in t11 and "mean over seeds and" not in t11
+    # 2 seeds: the interval is said to be a range
+    for name in ("table2", "table5", "table10"):
+        assert "With n < 5 seeds the interval is at most the range" in outs[name].markdown
+    assert "With n < 5" not in R.header("t", "smoke", [0, 1, 2, 3, 4])
+    # the smoke budget caps episodes at 100 agent steps x action repeat 2
+    assert ("DMC return (0–200, not 0–1000: episodes capped at 100 agent steps × action "
+            "repeat 2, reward ≤ 1 per control step)") in t2
+    assert "normalised DMC scores top out at 0.2, not 1" in t2
+    assert "DMC scale 0–200, not 0–1000" in t5
+
+
+def test_table2_aggregates_a_known_iqm_and_a_separated_probability(rendered):
+    """The oracle's normalised scores (fixture): 0.6 / 0.7 on the 3 ReacherHard envs used,
+    0.9 / 1.0 on the 4 FetchReach ones. Sorted, the 14 scores are 0.6 x3, 0.7 x3, 0.9 x4,
+    1.0 x4; the IQM drops the 3 lowest and the 3 highest (25 % of 14, rounded down) and
+    averages 0.7 x3, 0.9 x4, 1.0 x1: 6.7 / 8 = 0.8375 (the mean would be 11.5 / 14)."""
+    out = rendered["table2"][0]
+    s = out.summary
+    assert len(s["tasks_used"]) == 7
+    assert s["iqm"]["Oracle"]["mean"] == pytest.approx(0.8375)
+    assert f"| Oracle | {s['iqm']['Oracle']['mean']:.3f} [" in out.markdown
+    # every oracle run beats every run of the others on every env: P = 1, interval [1, 1]
+    for other in ("DreamSAC", "DreamerV3+RND"):
+        assert s["poi"][f"Oracle,{other}"]["mean"] == 1.0
+        assert s["poi"][f"{other},Oracle"]["mean"] == 0.0
+    assert "| Oracle > DreamSAC | 1.000 [1.000, 1.000] (n=2) |" in out.markdown
+    assert "| DreamSAC > Oracle | 0.000 [0.000, 0.000] (n=2) |" in out.markdown
+    # DreamSAC vs DreamerV3+RND: 1 on the 3 DMC envs (300 / 400 vs 100 / 200), 1/2 on the
+    # 4 Fetch envs (both 0.25 / 0.75: one win, one loss, two ties)
+    assert s["poi"]["DreamSAC,DreamerV3+RND"]["mean"] == pytest.approx(5 / 7)
+
+
+def test_table9_grid_line_names_each_configuration_once(rendered):
+    t9 = rendered["table9"][0].markdown
+    line = next(l for l in t9.splitlines() if "Grid: " in l)
+    for v in ("0.0", "0.01", "0.1"):
+        assert line.count(f"lambda_s={v})") == 1
+    assert line.count(" on ReacherHard-UnseenView, WalkerWalk-Train") == 3
 
 
 def test_missing_results_show_as_missing_never_zero(fixture, rendered):
@@ -231,7 +282,7 @@ def test_missing_results_show_as_missing_never_zero(fixture, rendered):
     assert "Envs used (7 of 8" in out.markdown
     t5 = rendered["table5"][0]
     line = next(l for l in t5.markdown.splitlines() if l.startswith("| tau=0.5"))
-    assert "— missing (2 failed: RuntimeError: boom)" in line
+    assert "— missing (2 of 2 seeds failed: RuntimeError: boom)" in line
     # a done row without the metric is missing too (Fetch without a success rate)
     store = ctx.store
     job = grid.resolve_cells([grid.Cell("r", "c", "random", "OOD/FetchPush-HeavyBlock-v0",
@@ -240,7 +291,72 @@ def test_missing_results_show_as_missing_never_zero(fixture, rendered):
     store.mark_done(job.jobs[0].key, {"metrics": {"return_mean": -40.0}, "phases": []})
     cr = grid.read_cell(store, job, S.raw_score)
     assert cr.values == [None]
-    assert cell_text(cr, ctx).startswith("— missing (no metric")
+    assert cell_text(cr, ctx) == "— missing (1 of 1 seed done without the metric)"
+
+
+def test_a_partial_cell_names_only_its_missing_seeds(fixture):
+    ctx, _ = fixture
+    rc = grid.resolve_cells([grid.Cell("r", "c", "random", "OOD/ReacherHard-UnseenView-v0",
+                                       "zeroshot-a")], "smoke", SEEDS)[0]
+    _done(ctx.store, rc.jobs[0], 120.0)
+    cr = grid.read_cell(ctx.store, rc, S.raw_score)
+    assert cr.statuses == ["done", "missing"]
+    assert cell_text(cr, ctx) == "120.0 (no CI, n=1 of 2) — partial: 1 of 2 seeds not run yet"
+    ctx.store.mark_running(rc.jobs[1].key, rc.jobs[1].to_dict())
+    ctx.store.mark_failed(rc.jobs[1].key, "Traceback ...\nValueError: nan")
+    cr = grid.read_cell(ctx.store, rc, S.raw_score)
+    assert cell_text(cr, ctx).endswith("— partial: 1 of 2 seeds failed: ValueError: nan")
+
+
+def test_set_overrides_appear_in_the_headers_and_the_banner(fixture, tmp_path):
+    import dataclasses
+    from leaderboard.__main__ import banner
+    from leaderboard.common import dmc_caps
+    ctx, resolved = fixture
+    ctx2 = dataclasses.replace(ctx, extra=(("pretrain_steps", 0),), out_dir=str(tmp_path))
+    for name in ("table2", "table9", "table10"):
+        md = run_table(name, ctx2, run=False)[0].markdown
+        assert "**Budget `smoke` with `--set pretrain_steps=0` for every job, seeds 0, 1" in md
+    t9 = run_table("table9", ctx2, run=False)[0].markdown
+    assert "`dreamsac` (zeroshot-a; pretrain_steps=0, lambda_s=0.0) on" in t9
+    t11 = run_table("table11", ctx2, run=False)[0].markdown
+    assert "(`--set pretrain_steps=0`) do not reach this measurement" in t11
+    b = banner("smoke", None, SEEDS, overrides=ctx2.extra)
+    assert "**Overrides:** `--set pretrain_steps=0` for every job" in b
+    assert "**Not run in this invocation:** table9" in banner("smoke", None, SEEDS, ["table9"])
+    # the episode cap comes from the config: without one, DMC's own 0-1000
+    assert dmc_caps(resolved["table9"]) == [(200, 100, 2)]
+    ctx3 = dataclasses.replace(ctx2, extra=(("episode_steps", None),))
+    t9 = run_table("table9", ctx3, run=False)[0].markdown
+    assert "DMC scale 0–1000)" in t9 and "`--set episode_steps=null`" in t9
+
+
+def test_banner_carries_the_commit_and_the_code_versions(rendered, monkeypatch):
+    from ood_suite.evaluator import protocols as P
+    from leaderboard.__main__ import banner, git_stamp
+    stamp = git_stamp()
+    assert re.fullmatch(r"[0-9a-f]{4,40}( \+ uncommitted changes)?", stamp)
+    assert git_stamp() == stamp                       # no timestamp in it
+    versions = rendered["table10"][1]["code_versions"]
+    assert versions == {"dreamsac": P.code_version(grid.agent_class("dreamsac")),
+                        "measurement jobs": f"leaderboard {grid.LEADERBOARD_VERSION}"}
+    b = banner("smoke", None, SEEDS, commit=stamp, versions=versions)
+    assert f"Code: git `{stamp}`" in b and f"`dreamsac` ({versions['dreamsac']})" in b
+    assert "with n < 5 seeds the interval is at most the range" in b
+    monkeypatch.setenv("PATH", "")
+    assert git_stamp() == "unknown"
+
+
+def test_table10_measurements_survive_a_moved_checkout(fixture):
+    import dataclasses
+    from leaderboard import table10
+    ctx, resolved = fixture
+    here = table10.measurements(ctx, resolved["table10"])
+    moved = table10.measurements(dataclasses.replace(ctx, runs_dir="/elsewhere/runs"),
+                                 resolved["table10"])
+    assert [m.key for m in moved] == [m.key for m in here]
+    assert moved[0].run_config["job_dir"].startswith("/elsewhere/runs/jobs/")
+    assert "job_dir" not in moved[0].config
 
 
 def test_unavailable_agent_renders_missing_with_its_reason(fixture):
@@ -290,12 +406,15 @@ def test_missing_jobs_run_once_then_are_skipped(tmp_path):
     assert second == {"jobs": 1, "ran": 0, "skipped": 1, "failed": 0}
     assert store.get(rs[0].jobs[0].key)["completions"] == 1
     ms = grid.MeasurementStore(store)
-    m = grid.Measurement("t", "m", "x:y", "smoke", 0, {"a": 1})
+    m = grid.Measurement("t", "m", "x:y", "smoke", 0, {"a": 1}, runtime={"path": "/here"})
     calls = []
     ex = lambda f, c: calls.append(c) or {"v": 3.0}  # noqa: E731
     assert grid.run_measurements([m], ms, executor=ex)["ran"] == 1
-    assert grid.run_measurements([m], ms, executor=ex)["ran"] == 0
-    assert calls == [{"a": 1}] and ms.get(m.key)["result"] == {"v": 3.0}
+    # a runtime value (a path) is passed on but not hashed: moved, the job is still done
+    moved = grid.Measurement("t", "m", "x:y", "smoke", 0, {"a": 1}, runtime={"path": "/there"})
+    assert moved.key == m.key
+    assert grid.run_measurements([moved], ms, executor=ex)["ran"] == 0
+    assert calls == [{"a": 1, "path": "/here"}] and ms.get(m.key)["result"] == {"v": 3.0}
     ms.close()
     store.close()
 
