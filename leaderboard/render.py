@@ -52,12 +52,13 @@ def fmt_est(est: Estimate | None, digits: int | str = 1, missing_reason: str | N
     return f"{est.mean:{spec}} [{est.lo:{spec}}, {est.hi:{spec}}] ({n})"
 
 
-def fmt_paper(entry: Mapping[str, Any] | None, digits: int | None = None) -> str:
+def fmt_paper(entry: Mapping[str, Any] | None, digits: int | None = None, unit: str = "") -> str:
+    """A seed value with its unit (e.g. '×') and the section it comes from."""
     if entry is None:
         return NOT_IN_SEED
     v = entry["value"]
     s = f"{v:.{digits}f}" if digits is not None else f"{v:g}"
-    return ("≈ " if entry.get("approx") else "") + s + f" ({entry['section']})"
+    return ("≈ " if entry.get("approx") else "") + s + unit + f" ({entry['section']})"
 
 
 def md_escape(s: str) -> str:

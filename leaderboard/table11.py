@@ -148,8 +148,8 @@ def render(ctx: Context, measurements_: list[Measurement]) -> R.TableOutput:
                        f"({d['memory_kind']})")
         pt = paper_lookup(NAME, row=lab, col="Training time / step")
         pm = paper_lookup(NAME, row=lab, col="Peak memory")
-        body.append([lab, t_txt, R.fmt_paper(pt, 2) + " ×", m_txt,
-                     R.fmt_paper(pm, 2) + " ×", abs_txt])
+        body.append([lab, t_txt, R.fmt_paper(pt, 2, "×"), m_txt,
+                     R.fmt_paper(pm, 2, "×"), abs_txt])
     machine = (res or {}).get("machine", "—")
     extra = [f"One measurement job (not seeds): every agent measured in the same run on "
              f"{machine}, batch = the budget's; the seed used one NVIDIA A100 and its paper "

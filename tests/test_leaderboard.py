@@ -226,7 +226,7 @@ def test_every_table_renders_from_the_fixture_store(rendered):
                                                                      "table10_fig3b.png"]
     assert all(os.path.getsize(f) > 5000 for f in outs["table10"].figures)
     t11 = outs["table11"].markdown
-    assert "| DreamSAC | 1.50× |" in t11 and "1.20×" in t11 and "1.35 (Table 11" in t11
+    assert "| DreamSAC | 1.50× |" in t11 and "1.20×" in t11 and "1.35× (Table 11" in t11
     # one measured ratio: no claim of a mean over seeds or an interval
     assert "one side-by-side measurement" in t11 and "mean over seeds and" not in t11
     # 2 seeds: the interval is said to be a range
