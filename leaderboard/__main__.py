@@ -145,9 +145,9 @@ def banner(budget: str, tasks, seeds, render_only=(), *, overrides=(), commit="u
                      f"paper's.** The `{budget}` budget "
                      + ("(1 000 pretraining + 500 adaptation env steps, tiny models, 2 "
                         "evaluation episodes) checks that the pipeline runs end to end; it "
-                        "does not train agents to the seed's level." if budget == "smoke"
+                        "does not train agents to the paper's level." if budget == "smoke"
                         else "is far below the paper's (Table 7: 2·10⁶ + 5·10⁵ steps).")
-                     + " The paper's printed values sit in their own 'seed' columns; they "
+                     + " The paper's printed values sit in their own 'paper' columns; they "
                        "are never ours.")
     if overrides:
         lines.append(f"> **Overrides:** {R.fmt_overrides(overrides)} for every job: not the "
@@ -199,6 +199,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = a.results or grid.DEFAULT_RESULTS
     runs_dir = a.runs_dir or os.path.dirname(os.path.abspath(results))
     seeds = a.seeds if a.seeds is not None else grid.DEFAULT_SEEDS.get(a.budget, [0])
+    if len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        print(f"leaderboard: --seeds must be distinct and >= 0 (a repeated seed would "
+              f"count one run twice); got {' '.join(map(str, seeds))}", file=sys.stderr)
+        return 2
+    if a.tasks:
+        from ood_suite import catalog
+        known = sorted({e.task for e in catalog.ENTRIES})
+        bad = [t for t in a.tasks if t not in known]
+        if bad or len(set(a.tasks)) != len(a.tasks):
+            print(f"leaderboard: --tasks: {'unknown ' + ', '.join(bad) if bad else 'repeated'}"
+                  f"; catalog tasks: {', '.join(known)}", file=sys.stderr)
+            return 2
     try:
         store = ResultsStore(results)
     except StoreError as e:

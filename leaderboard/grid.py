@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import queue
 import socket
 import sqlite3
 import time
@@ -330,7 +331,14 @@ def run_in_fresh_process(func: str, config: Mapping[str, Any]) -> dict[str, Any]
     p = ctx.Process(target=_child, args=(func, dict(config), q), daemon=False)
     p.start()
     try:
-        kind, payload = q.get()
+        while True:   # a child killed by the OOM killer or a signal puts nothing: notice it
+            try:
+                kind, payload = q.get(timeout=5.0)
+                break
+            except queue.Empty:
+                if not p.is_alive() and q.empty():
+                    raise RuntimeError(f"{func} died (exit code {p.exitcode}) before "
+                                       f"returning a result") from None
     finally:
         p.join()
     if kind == "error":

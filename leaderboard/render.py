@@ -1,10 +1,10 @@
-"""Markdown and PNG output of the tables; the seed's printed values (paper_values.json).
+"""Markdown and PNG output of the tables; the paper's printed values (paper_values.json).
 
 Rules every table follows:
 
-- our numbers and the seed's numbers are in separate columns; a seed column's header says
-  it is the seed's and which section the value comes from; where the seed prints nothing
-  the cell says so;
+- our numbers and the paper's numbers are in separate columns; a paper column's header
+  says it is the paper's and which section the value comes from; where the paper prints
+  nothing the cell says so;
 - a cell with no done result says ``missing`` and why — never 0;
 - the header of every table gives the budget, its ``--set`` overrides, the seeds and what
   the interval is (and what it is worth with few seeds).
@@ -20,7 +20,7 @@ from typing import Any, Iterable, Mapping, Sequence
 from leaderboard.stats import Estimate
 
 MISSING = "— missing"
-NOT_IN_SEED = "not printed in the seed"
+NOT_IN_SEED = "not printed in the paper"
 _PAPER_FILE = os.path.join(os.path.dirname(__file__), "paper_values.json")
 
 
@@ -53,7 +53,7 @@ def fmt_est(est: Estimate | None, digits: int | str = 1, missing_reason: str | N
 
 
 def fmt_paper(entry: Mapping[str, Any] | None, digits: int | None = None, unit: str = "") -> str:
-    """A seed value with its unit (e.g. '×') and the section it comes from."""
+    """A paper value with its unit (e.g. '×') and the section it comes from."""
     if entry is None:
         return NOT_IN_SEED
     v = entry["value"]
@@ -105,7 +105,7 @@ def header(title: str, budget: str, seeds: Sequence[int], extra: Sequence[str] =
         head += (interval_caveat(len(seeds)) + " ") if interval_caveat(len(seeds)) else ""
     else:
         head += f".** Ours: {ours} "
-    head += ("Seed columns: the values the DreamSAC supplementary prints "
+    head += ("Paper columns: the values the DreamSAC supplementary prints "
              "(leaderboard/paper_values.json), never ours.")
     return "\n".join([f"### {title}", "", head, *extra]) + "\n"
 
@@ -126,11 +126,23 @@ def _plt():
     return plt
 
 
+def ours_label(n: int) -> str:
+    """Legend of our bars: what the error bar is worth at ``n`` seeds."""
+    if n < 2:
+        return "ours (no interval)"
+    if n < FEW_SEEDS:
+        return f"ours (mean; bar ≈ range of the {n} seeds)"
+    return "ours (mean, 95 % CI)"
+
+
 def bar_figure(path: str, title: str, labels: Sequence[str],
-               ours: Sequence[Estimate | None], paper: Sequence[float | None] | None = None,
-               ylabel: str = "score", paper_label: str = "seed (paper's printed value)") -> str:
-    """Our means with their intervals as bars; the seed's values as separate markers;
-    missing cells as hatched empty slots labelled 'missing'."""
+               ours: Sequence[Estimate | None],
+               paper: Sequence[float | None] | Mapping[str, Sequence[float | None]] | None = None,
+               ylabel: str = "score", paper_label: str = "paper (its printed value)",
+               ours_label: str = "ours (mean, 95 % CI)") -> str:
+    """Our means with their intervals as bars; the paper's values as separate markers (one
+    labelled series per mapping entry when ``paper`` is a mapping: e.g. the two versions of
+    Table 9); missing cells as empty slots labelled 'missing'."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(max(4.0, 0.9 * len(labels) + 2), 3.6))
     xs = list(range(len(labels)))
@@ -144,12 +156,17 @@ def bar_figure(path: str, title: str, labels: Sequence[str],
         if est.lo is not None:
             err = [[est.mean - est.lo], [est.hi - est.mean]]
         ax.bar(x, est.mean, yerr=err, color="#4c72b0", capsize=3,
-               label="ours (mean, 95 % CI)" if x == next(
+               label=ours_label if x == next(
                    i for i, e in enumerate(ours) if e is not None) else None)
-    if paper is not None and any(p is not None for p in paper):
-        px = [x for x, p in zip(xs, paper) if p is not None]
-        py = [p for p in paper if p is not None]
-        ax.scatter(px, py, marker="D", color="#dd8452", zorder=3, label=paper_label)
+    series = (dict(paper) if isinstance(paper, Mapping) else
+              {paper_label: paper} if paper is not None else {})
+    styles = (("D", "#dd8452"), ("s", "#55a868"), ("^", "#c44e52"), ("v", "#8172b3"))
+    for k, (lab, vals) in enumerate(series.items()):
+        px = [x for x, p in zip(xs, vals) if p is not None]
+        if px:
+            marker, color = styles[k % len(styles)]
+            ax.scatter(px, [p for p in vals if p is not None], marker=marker, color=color,
+                       zorder=3, label=lab)
     ax.set_xticks(xs)
     ax.set_xticklabels(labels, rotation=30, ha="right", fontsize=8)
     ax.set_ylabel(ylabel)

@@ -1,7 +1,7 @@
 """Return tables over a list of agent configurations (Tables 5, 8, 9): shared renderer.
 
 A sweep table has rows (one configuration each) and one or more env columns; each env
-column may be paired with a seed column that names the section its values come from.
+column may be paired with a paper column that names the section its values come from.
 """
 from __future__ import annotations
 
@@ -27,8 +27,8 @@ class Row:
 class EnvColumn:
     label: str                 # column header (ours)
     env: str
-    paper_header: str | None   # header of the paired seed column (None: no seed column)
-    paper_match: dict | None   # extra keys to find the seed entry (e.g. {"version": "text"})
+    paper_header: str | None   # header of the paired paper column (None: no paper column)
+    paper_match: dict | None   # extra keys to find the paper entry (e.g. {"version": "text"})
 
 
 def cells(rows: Sequence[Row], columns: Sequence[EnvColumn]) -> list[Cell]:
@@ -39,14 +39,15 @@ def cells(rows: Sequence[Row], columns: Sequence[EnvColumn]) -> list[Cell]:
 def render(ctx: Context, resolved, *, name: str, title: str, rows: Sequence[Row],
            columns: Sequence[EnvColumn], notes: Sequence[str] = (),
            paper_of=None) -> R.TableOutput:
-    """``paper_of(row_label, column) -> entry | None`` finds the seed's value."""
+    """``paper_of(row_label, column) -> entry | None`` finds the paper's value."""
     results = read_all(ctx, resolved)
     headers = ["configuration"]
     for c in columns:
         headers.append(f"{c.label} (ours)")
         if c.paper_header:
             headers.append(c.paper_header)
-    body, fig_ours, fig_paper, fig_labels = [], [], [], []
+    body, fig_ours, fig_labels = [], [], []
+    fig_paper = {c.paper_header: [] for c in columns if c.paper_header}   # one series each
     for r in rows:
         line = [r.label + (f" — {r.note}" if r.note else "")]
         for c in columns:
@@ -57,7 +58,8 @@ def render(ctx: Context, resolved, *, name: str, title: str, rows: Sequence[Row]
                 line.append(R.fmt_paper(entry))
             fig_labels.append(f"{r.label}\n{c.label}" if len(columns) > 1 else r.label)
             fig_ours.append(estimate(cr, ctx))
-            fig_paper.append(entry["value"] if entry else None)
+            for head, vals in fig_paper.items():
+                vals.append(entry["value"] if entry and head == c.paper_header else None)
         body.append(line)
     extra = [f"Cells: mean return of the evaluation episodes (DMC scale {dmc_scale(resolved)})."
              f" Grid: " + "; ".join(describe_cells(resolved, ctx.extra, envs=True)) + "."
@@ -66,7 +68,7 @@ def render(ctx: Context, resolved, *, name: str, title: str, rows: Sequence[Row]
           + R.markdown_table(headers, body))
     fig = R.bar_figure(ctx.fig(f"{name}.png"), f"{title} (budget {ctx.budget})",
                        [s.replace("\n", " · ") for s in fig_labels], fig_ours, fig_paper,
-                       ylabel="return")
+                       ylabel="return", ours_label=R.ours_label(len(ctx.seeds)))
     summary = {f"{r.label} | {c.label}": (lambda e: e.as_dict() if e else None)(
         estimate(results[(r.label, c.label)], ctx)) for r in rows for c in columns}
     return R.TableOutput(name, md + "\n", [fig], summary)

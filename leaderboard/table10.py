@@ -89,7 +89,9 @@ def measure(config: Mapping[str, Any]) -> dict[str, Any]:
     found = Checkpoints(os.path.join(config["job_dir"], "ckpt"), config["job_dir"]).latest_good()
     if found is None:
         raise RuntimeError(f"no good checkpoint in {config['job_dir']}")
-    env = gym.make(config["env"])
+    # the env exactly as the model job built it (image size, action repeat, obs mode)
+    from ood_suite.evaluator.runner import env_kwargs_for
+    env = gym.make(config["env"], **env_kwargs_for(config["env"], job.config, job.spec.env_id))
     h, n = int(config["horizon"]), int(config["episodes"])
     rng = np.random.default_rng(int(config["seed"]))
     agent = agent_class(AGENT)(env.observation_space, env.action_space, dict(job.config),
@@ -180,13 +182,16 @@ def render(ctx: Context, resolved, measurements_: list[Measurement]) -> R.TableO
     reason = "; ".join(sorted(set(reasons))) or None
     headers = ["metric"]
     for lab, _ in INTEGRATORS:
-        headers += [f"{lab} inference (ours)", f"{lab} (seed: Table 10)"]
+        headers += [f"{lab} inference (ours)", f"{lab} (paper: Table 10)"]
     body, labels, ours, paper = [], [], [], []
     for mlab, m in METRICS:
         line = [mlab + " (↓)"]
         for ilab, i in INTEGRATORS:
             est = S.cell_estimate(vals[(m, i)], reps=ctx.reps)
-            line.append(R.fmt_est(est, ".3g", missing_reason=reason, expected_n=len(ctx.seeds)))
+            txt = R.fmt_est(est, ".3g", missing_reason=reason, expected_n=len(ctx.seeds))
+            if est is not None and reason:     # some models measured: say why not the rest
+                txt += f" (others: {reason})"
+            line.append(txt)
             e = paper_lookup(NAME, row=mlab, col=ilab)
             line.append(R.fmt_paper(e))
             labels.append(f"{mlab} {ilab}")
@@ -196,11 +201,15 @@ def render(ctx: Context, resolved, measurements_: list[Measurement]) -> R.TableO
     extra = [f"Measurement jobs: one pre-trained `{AGENT}` model per seed "
              f"(`{ENV}`, zeroshot-a stopped after the reward-free pretraining: "
              f"adapt_steps=0), {EPISODES.get(ctx.budget, 2)} rollouts of H = "
-             f"{HORIZON} steps per measurement; interval over models."]
+             f"{HORIZON} steps per measurement; interval over models. Units: the MSE is "
+             f"per pixel on the model's image scale (obs/255 − 0.5); σ_H is in the units of "
+             f"the learned H_φ, which has no fixed scale — compare the two integrators "
+             f"within a row, not our numbers with the paper's."]
     md = (R.header(TITLE, ctx.budget, ctx.seeds, extra, ctx.extra) + "\n"
           + R.markdown_table(headers, body))
     figs = [R.bar_figure(ctx.fig(f"{NAME}.png"), f"{TITLE} (budget {ctx.budget})", labels,
-                         ours, paper, ylabel="value (lower is better)")]
+                         ours, paper, ylabel="value (lower is better)",
+                         paper_label="paper: Table 10", ours_label=R.ours_label(len(ctx.seeds)))]
     if curves:
         figs.append(energy_figure(ctx.fig(f"{NAME}_fig3b.png"), curves, ctx.budget))
         md += ("\n\nFigure 3b (second figure): H_φ along one zero-action and one random-action "

@@ -7,7 +7,7 @@ the same synthetic replay batch shape (the budget's ``batch_size`` x ``seq_len``
 untimed, then ``updates`` timed updates in the ``scratch`` phase (extrinsic reward, the
 same phase for both). Peak memory: CUDA ``max_memory_allocated`` where the agent runs on
 a GPU, else the process's peak resident set (VmHWM) minus its resident set before the
-agent was built (CPU RAM, not the seed's GPU memory: the header says which). The seed
+agent was built (CPU RAM, not the paper's GPU memory: the header says which). The paper
 measured on one A100 at its paper budget; ours runs on the machine that makes the table.
 
 If ``dreamsac`` is not installed the job measures DreamerV3 alone and the ratio rows say
@@ -48,6 +48,9 @@ def measure_one(config: Mapping[str, Any]) -> dict[str, Any]:
     from ood_suite.evaluator import protocols as P
     cls = registry.load(config["agent"])
     cfg = P.resolve_config(cls, config["budget"])
+    if config.get("device", "auto") == "auto":    # measure on the GPU of the machine, if any
+        import torch
+        cfg = {**cfg, "device": "cuda" if torch.cuda.is_available() else "cpu"}
     b, t = int(cfg["batch_size"]), int(cfg["seq_len"])
     obs_space = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
     act_space = gym.spaces.Box(-1.0, 1.0, (int(config["action_dim"]),), np.float32)
@@ -99,7 +102,14 @@ def measure(config: Mapping[str, Any]) -> dict[str, Any]:
         per[a] = run_in_fresh_process("leaderboard.table11:measure_one",
                                       {**config, "agent": a})
     import platform
-    return {"agents": per, "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+    machine = f"{platform.machine()}, {os.cpu_count()} CPUs"
+    try:
+        import torch
+        if torch.cuda.is_available():
+            machine += f", {torch.cuda.get_device_name(0)}"
+    except ImportError:
+        pass
+    return {"agents": per, "machine": machine,
             "updates": config["updates"]}
 
 
@@ -108,9 +118,19 @@ def measurements(ctx: Context) -> list[Measurement]:
     if REFERENCE not in agents:
         agents = [REFERENCE]   # unavailable: the job is reported as such, never run
     cfg = {"budget": ctx.budget, "agents": agents, "action_dim": 6, "seed": 0,
-           "warmup": 2, "updates": UPDATES.get(ctx.budget, 5)}
+           "warmup": 2, "updates": UPDATES.get(ctx.budget, 5), "device": "auto"}
     return [Measurement(NAME, "step_time_memory", "leaderboard.table11:measure", ctx.budget,
                         0, cfg, tuple(agents))]
+
+
+def _incomparable(d: Mapping[str, Any], ref: Mapping[str, Any]) -> str | None:
+    """Why an agent's figures cannot be divided by the reference's (None: they can)."""
+    if d.get("memory_kind") != ref.get("memory_kind") or d.get("batch") != ref.get("batch"):
+        return (f"measured unlike {REFERENCE} ({d.get('memory_kind')}, batch {d.get('batch')}"
+                f" vs {ref.get('memory_kind')}, batch {ref.get('batch')})")
+    if not ref.get("peak_mib", 0) > 0 or not ref.get("s_per_update", 0) > 0:
+        return f"{REFERENCE}'s peak memory or step time measured as 0"
+    return None
 
 
 def render(ctx: Context, measurements_: list[Measurement]) -> R.TableOutput:
@@ -128,19 +148,20 @@ def render(ctx: Context, measurements_: list[Measurement]) -> R.TableOutput:
         reason = None
     per = (res or {}).get("agents", {})
     ref = per.get(REFERENCE)
-    headers = ["method", "training time / step (ours, ratio)", "seed: Table 11 (§10.1)",
-               "peak memory (ours, ratio)", "seed: Table 11 (§10.1)", "ours, absolute"]
+    headers = ["method", "training time / step (ours, ratio)", "paper: Table 11 (§10.1)",
+               "peak memory (ours, ratio)", "paper: Table 11 (§10.1)", "ours, absolute"]
     body, ratios = [], {}
     for a in AGENTS:
         lab = LABELS[a]
         d = per.get(a)
-        if d is None or ref is None:
-            miss = reason or agent_unavailable(a) or "not in the measured run"
+        bad = None if d is None or ref is None else _incomparable(d, ref)
+        if d is None or ref is None or bad:
+            miss = reason or agent_unavailable(a) or bad or "not in the measured run"
             t_txt = m_txt = R.MISSING + f" ({miss})"
             abs_txt = R.MISSING
         else:
             rt = d["s_per_update"] / ref["s_per_update"]
-            rm = d["peak_mib"] / ref["peak_mib"] if ref["peak_mib"] > 0 else float("nan")
+            rm = d["peak_mib"] / ref["peak_mib"]
             ratios[lab] = (rt, rm)
             t_txt, m_txt = f"{rt:.2f}×", f"{rm:.2f}×"
             abs_txt = (f"{d['s_per_update'] * 1000:.0f} ms/update (median of "
@@ -152,7 +173,7 @@ def render(ctx: Context, measurements_: list[Measurement]) -> R.TableOutput:
                      R.fmt_paper(pm, 2, "×"), abs_txt])
     machine = (res or {}).get("machine", "—")
     extra = [f"One measurement job (not seeds): every agent measured in the same run on "
-             f"{machine}, batch = the budget's; the seed used one NVIDIA A100 and its paper "
+             f"{machine}, batch = the budget's; the paper used one NVIDIA A100 and its paper "
              f"budget, so only the ratios are comparable, and loosely. Memory here is CPU "
              f"RSS unless the agents ran on a GPU (see 'ours, absolute')."]
     if ctx.extra:
@@ -175,5 +196,6 @@ def render(ctx: Context, measurements_: list[Measurement]) -> R.TableOutput:
             e = paper_lookup(NAME, row=lab, col=col)
             paper.append(e["value"] if e else None)
     fig = R.bar_figure(ctx.fig(f"{NAME}.png"), f"{TITLE} (budget {ctx.budget})", labels,
-                       ours, paper, ylabel="ratio to DreamerV3")
+                       ours, paper, ylabel="ratio to DreamerV3", paper_label="paper: Table 11",
+                       ours_label="ours (one run, no interval)")
     return R.TableOutput(NAME, md + "\n", [fig], {"ratios": ratios, "reason": reason})

@@ -3,7 +3,7 @@
 Rows come from the catalog (every variant but ``Train`` / ``DistTrain``), columns are the
 three agents. DreamerV3+RND and DreamSAC run the zero-shot protocol (§8.1: "strict OOD
 protocols ... never seen the target configuration"), the oracle is DreamerV3 trained
-from scratch on the target (§8.1). The main paper's Table 2 is not available; the seed
+from scratch on the target (§8.1). The main paper's Table 2 is not available; the supplementary
 quotes two of its numbers (§8.1: oracle ≈ 954 and DreamSAC ≈ 321 on Reacher Unseen View).
 
 Across tasks (same grid): IQM with stratified-bootstrap CIs, performance profiles and
@@ -43,18 +43,21 @@ def _matrices(ctx, results, envs):
     mats, why = {}, {}
     for col, _, _ in COLUMNS:
         m = np.full((len(ctx.seeds), len(envs)), np.nan)
+        done = 0
         for j, env in enumerate(envs):
             cr = results[(env, col)]
             rows = [ctx.store.get(job.key) for job in cr.resolved.jobs]
             for i, row in enumerate(rows):
                 if row is not None and row["status"] == "done":
+                    done += 1
                     v = S.normalise(env, row)
                     if v is not None:
                         m[i, j] = v
         if np.isnan(m).all():
             reason = next((results[(e, col)].resolved.reason for e in envs
                            if results[(e, col)].resolved.reason), None)
-            why[col] = reason or "no done result"
+            why[col] = reason or (f"{done} done job(s), none with its metric" if done
+                                  else "no done result")
         else:
             mats[col] = m
     return mats, why
@@ -113,7 +116,7 @@ def render(ctx: Context, resolved) -> R.TableOutput:
     results = read_all(ctx, resolved)
     headers = ["env (from the catalog)"]
     for col, _, _ in COLUMNS:
-        headers += [f"{col} (ours)", f"{col} (seed)"]
+        headers += [f"{col} (ours)", f"{col} (paper)"]
     rows = []
     for env in envs:
         fetch = S.family_of(env) == "fetch"
@@ -121,7 +124,7 @@ def render(ctx: Context, resolved) -> R.TableOutput:
         for col, _, _ in COLUMNS:
             r.append(cell_text(results[(env, col)], ctx, 2 if fetch else 1))
             r.append(R.fmt_paper(paper_lookup(NAME, row=env, col=col)).replace(
-                R.NOT_IN_SEED, "not in seed"))
+                R.NOT_IN_SEED, "not in paper"))
         rows.append(r)
     scope = (f"Rows restricted to the task(s) {', '.join(ctx.tasks)} of the catalog "
              f"({len(envs)} of {len(ood_envs())} OOD envs)." if ctx.tasks else

@@ -1,6 +1,6 @@
 """Table 5 (§6.3): sensitivity to the InfoNCE temperature τ, DreamSAC on ReacherHard-UnseenView.
 
-The seed's caption says Reacher Hard (Unseen View), mean over 5 seeds; its text says the
+The paper's caption says Reacher Hard (Unseen View), mean over 5 seeds; its text says the
 sweep is on 'FetchPush New View'. We run the caption's task; both readings are recorded
 in paper_values.json and shown below the table. τ reaches the agent as the config
 override ``tau`` (a different τ is a different config hash, hence a different job);
@@ -18,10 +18,10 @@ TAUS = (0.05, 0.07, 0.1, 0.2, 0.5)
 ROWS = tuple(sweep.Row(f"tau={t:g}", "dreamsac", (("tau", t),), "zeroshot-a",
                        "paper's choice" if t == 0.07 else "") for t in TAUS)
 COLUMNS = (sweep.EnvColumn("ReacherHard-UnseenView", ENV,
-                           "seed: Table 5 (caption: Reacher Hard Unseen View)", None),)
+                           "paper: Table 5 (caption: Reacher Hard Unseen View)", None),)
 NOTES = ("Seed inconsistency, shown not hidden: Table 5's caption names Reacher Hard "
          "(Unseen View) while §6.3's text says the sensitivity analysis is on 'FetchPush New "
-         "View'. The seed prints one set of numbers; we run the caption's env.",)
+         "View'. The paper prints one set of numbers; we run the caption's env.",)
 
 
 def cells(ctx: Context):

@@ -1,11 +1,11 @@
 """Table 8 (§9.2): exploration bonuses on one Hamiltonian backbone, WalkerWalk-UnseenGravity.
 
-The seed re-implements ICM and Plan2Explore on DreamSAC's own backbone (Hamiltonian
+The paper re-implements ICM and Plan2Explore on DreamSAC's own backbone (Hamiltonian
 prior, same encoder and hyperparameters) and compares them with symmetry exploration.
 Here that is the ``dreamsac`` agent with its exploration-bonus switch ``exploration``
 (``icm``, ``p2e``; the default ``symmetry`` is DreamSAC's own RND → |ΔH| annealing). Extra, clearly labelled context rows run the plain DreamerV3
-backbone's ICM and Plan2Explore agents (no Hamiltonian): not the seed's setting, so they
-have no seed value.
+backbone's ICM and Plan2Explore agents (no Hamiltonian): not the paper's setting, so they
+have no paper value.
 
 Seed inconsistency: §9.2's text introduces the comparison on GymFetch Heavy Block, its
 Table 8 and the sentence after it say Walker-walk Unseen Gravity (1× → 1.5×). We run the
@@ -25,16 +25,16 @@ ROWS = (
     sweep.Row("Plan2Explore", "dreamsac", ((BONUS_KEY, "p2e"),), "zeroshot-a"),
     sweep.Row("Symmetry (DreamSAC)", "dreamsac", (), "zeroshot-a", "DreamSAC's default bonus"),
     sweep.Row("context: DreamerV3+ICM, plain backbone", "dreamerv3-icm", (), "zeroshot-a",
-              "not the seed's setting (no Hamiltonian prior)"),
+              "not the paper's setting (no Hamiltonian prior)"),
     sweep.Row("context: DreamerV3+Plan2Explore, plain backbone", "dreamerv3-p2e", (),
-              "zeroshot-a", "not the seed's setting (no Hamiltonian prior)"),
+              "zeroshot-a", "not the paper's setting (no Hamiltonian prior)"),
 )
-COLUMNS = (sweep.EnvColumn("WalkerWalk-UnseenGravity", ENV, "seed: Table 8 (§9.2)", None),)
+COLUMNS = (sweep.EnvColumn("WalkerWalk-UnseenGravity", ENV, "paper: Table 8 (§9.2)", None),)
 NOTES = ("Seed inconsistency, shown not hidden: §9.2's text announces the comparison on "
          "GymFetch Heavy Block; Table 8's caption and the text after it say DMC Walker-walk "
          "Unseen Gravity. We run the caption's env.",
          "The two 'context' rows are the DreamerV3 backbone's own ICM / Plan2Explore agents, "
-         "without the Hamiltonian prior: they are not what the seed's Table 8 measures.")
+         "without the Hamiltonian prior: they are not what the paper's Table 8 measures.")
 
 
 def cells(ctx: Context):

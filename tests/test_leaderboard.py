@@ -204,7 +204,7 @@ def test_every_table_renders_from_the_fixture_store(rendered):
     row = next(l for l in t2.splitlines() if l.startswith("| OOD/ReacherHard-UnseenView-v0"))
     # ours: mean of the two seeds, with a CI, per agent
     assert [c.split(" [")[0] for c in row.split(" | ")[1::2]] == ["150.0", "350.0", "650.0"]
-    assert "≈ 954 (§8.1" in row and "≈ 321 (§8.1" in row   # the seed's, in seed columns
+    assert "≈ 954 (§8.1" in row and "≈ 321 (§8.1" in row   # the paper's, in paper columns
     fetch = next(l for l in t2.splitlines() if l.startswith("| OOD/FetchReach-UnseenGoal-v0"))
     assert fetch.count("0.50 [") == 2 and "0.95 [" in fetch and "success rate" in fetch
     # rows come from the catalog
@@ -216,9 +216,9 @@ def test_every_table_renders_from_the_fixture_store(rendered):
     assert "| tau=0.2 | 350.0 [" in t5 and "245.3 (Table 5" in t5
     t9 = outs["table9"].markdown
     assert "306.5 (§9.3 text)" in t9 and "967.43 (Table 9)" in t9
-    assert "seed version 1" in t9 and "seed version 2" in t9
+    assert "paper version 1" in t9 and "paper version 2" in t9
     t8 = outs["table8"].markdown
-    assert "499.91" in t8 and "not the seed's setting" in t8
+    assert "499.91" in t8 and "not the paper's setting" in t8
     t10 = outs["table10"].markdown
     assert "0.205 [" in t10 and "0.215 (Table 10" in t10
     assert "Figure 3b" in t10
@@ -469,3 +469,53 @@ def test_integrator_report_on_a_separable_model():
         assert np.isfinite(r["mse"]) and r["sigma_h"] >= 0 and len(r["energy"]) == 6
     # the same start state (the posterior mean) for both integrators
     assert reps["euler"]["energy"][0] == reps["leapfrog"]["energy"][0]
+
+
+# -- review fixes: unlike measurements, a dead child, bad seeds and tasks ----------------
+def test_table11_shows_missing_rather_than_dividing_unlike_measurements(tmp_path):
+    from leaderboard import table11
+    store = ResultsStore(str(tmp_path / "r.sqlite"))
+    ctx = Context("smoke", [0], store, grid.MeasurementStore(store), str(tmp_path / "r.sqlite"),
+                  str(tmp_path / "runs"), str(tmp_path / "figs"), REPS, (), None)
+    (m,) = table11.measurements(ctx)
+    assert m.config["device"] == "auto"       # the GPU of the measuring machine, if any
+
+    def table(ref, other):
+        ctx.mstore.mark_running(m.key, m.config)
+        ctx.mstore.mark_done(m.key, {"machine": "test", "updates": 3, "agents": {
+            "dreamerv3": {"s_per_update": 1.0, "s_per_update_all": [1.0], "batch": [4, 16], **ref},
+            "dreamsac": {"s_per_update": 1.5, "s_per_update_all": [1.5], "batch": [4, 16],
+                         **other}}})
+        return table11.render(ctx, [m]).markdown
+
+    row = lambda md: next(l for l in md.splitlines() if l.startswith("| DreamSAC"))  # noqa: E731
+    ok = table({"peak_mib": 100.0, "memory_kind": "rss"}, {"peak_mib": 120.0, "memory_kind": "rss"})
+    assert "| 1.50× |" in row(ok) and "| 1.20× |" in row(ok)
+    zero = table({"peak_mib": 0.0, "memory_kind": "rss"}, {"peak_mib": 120.0, "memory_kind": "rss"})
+    assert "nan" not in zero and "— missing (dreamerv3's peak memory" in row(zero)
+    unlike = table({"peak_mib": 100.0, "memory_kind": "rss"},
+                   {"peak_mib": 120.0, "memory_kind": "cuda"})
+    assert "×" not in row(unlike).split("|")[2] and "measured unlike dreamerv3" in row(unlike)
+    ctx.mstore.close()
+    store.close()
+
+
+def _die(config):
+    os._exit(3)      # what the OOM killer leaves: no result, no traceback
+
+
+def test_a_measurement_child_that_dies_fails_instead_of_hanging():
+    with pytest.raises(RuntimeError, match="exit code 3"):
+        grid.run_in_fresh_process(f"{__name__}:_die", {})
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--seeds", "0", "0"], "distinct"),
+    (["--tasks", "ReacherHrad"], "unknown ReacherHrad"),
+])
+def test_repeated_seeds_and_unknown_tasks_exit_2(tmp_path, capsys, argv, message):
+    from leaderboard.__main__ import main
+    rc = main(["table2", "--budget", "smoke", "--no-run", "--results",
+               str(tmp_path / "r.sqlite"), "--out-dir", str(tmp_path / "out"), *argv])
+    assert rc == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
