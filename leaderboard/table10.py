@@ -213,7 +213,7 @@ def render(ctx: Context, resolved, measurements_: list[Measurement]) -> R.TableO
     if curves:
         figs.append(energy_figure(ctx.fig(f"{NAME}_fig3b.png"), curves, ctx.budget))
         md += ("\n\nFigure 3b (second figure): H_φ along one zero-action and one random-action "
-               f"open-loop rollout of the seed-{curves['seed']} model, per integrator.\n")
+               f"open-loop rollout of the model of training seed {curves['seed']}, per integrator.\n")
     return R.TableOutput(NAME, md + "\n", figs, {"reason": reason})
 
 

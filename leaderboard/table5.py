@@ -19,7 +19,7 @@ ROWS = tuple(sweep.Row(f"tau={t:g}", "dreamsac", (("tau", t),), "zeroshot-a",
                        "paper's choice" if t == 0.07 else "") for t in TAUS)
 COLUMNS = (sweep.EnvColumn("ReacherHard-UnseenView", ENV,
                            "paper: Table 5 (caption: Reacher Hard Unseen View)", None),)
-NOTES = ("Seed inconsistency, shown not hidden: Table 5's caption names Reacher Hard "
+NOTES = ("Paper inconsistency, shown not hidden: Table 5's caption names Reacher Hard "
          "(Unseen View) while §6.3's text says the sensitivity analysis is on 'FetchPush New "
          "View'. The paper prints one set of numbers; we run the caption's env.",)
 

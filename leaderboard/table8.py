@@ -7,7 +7,7 @@ Here that is the ``dreamsac`` agent with its exploration-bonus switch ``explorat
 backbone's ICM and Plan2Explore agents (no Hamiltonian): not the paper's setting, so they
 have no paper value.
 
-Seed inconsistency: §9.2's text introduces the comparison on GymFetch Heavy Block, its
+Paper inconsistency: §9.2's text introduces the comparison on GymFetch Heavy Block, its
 Table 8 and the sentence after it say Walker-walk Unseen Gravity (1× → 1.5×). We run the
 table's env.
 """
@@ -30,7 +30,7 @@ ROWS = (
               "zeroshot-a", "not the paper's setting (no Hamiltonian prior)"),
 )
 COLUMNS = (sweep.EnvColumn("WalkerWalk-UnseenGravity", ENV, "paper: Table 8 (§9.2)", None),)
-NOTES = ("Seed inconsistency, shown not hidden: §9.2's text announces the comparison on "
+NOTES = ("Paper inconsistency, shown not hidden: §9.2's text announces the comparison on "
          "GymFetch Heavy Block; Table 8's caption and the text after it say DMC Walker-walk "
          "Unseen Gravity. We run the caption's env.",
          "The two 'context' rows are the DreamerV3 backbone's own ICM / Plan2Explore agents, "

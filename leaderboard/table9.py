@@ -23,7 +23,7 @@ COLUMNS = (
     sweep.EnvColumn("WalkerWalk-Train", "OOD/WalkerWalk-Train-v0",
                     "paper version 2: Table 9 (Walker-walk)", {"version": "table"}),
 )
-NOTES = ("Seed inconsistency, shown not hidden: §9.3's text reports the λ_s ablation on "
+NOTES = ("Paper inconsistency, shown not hidden: §9.3's text reports the λ_s ablation on "
          "Reacher-Hard (306.5 / 321.9 / 152.4) and cites Table 9, whose caption says "
          "Walker-walk (967.43 / 996.50 / 921.66). Both are printed, each beside our run on "
          "the env it names.",)
