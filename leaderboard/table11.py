@@ -1,6 +1,7 @@
 """Table 11 (§10.1): training time per step and peak memory, DreamSAC relative to DreamerV3.
 
-One measurement job measures every listed agent in the same run, one after the other, on
+One measurement job measures every listed agent in the same run, alternating between the
+agents for ``ROUNDS`` rounds (A B A B: a shared machine's drifting load reaches both), on
 the same synthetic replay batch shape (the budget's ``batch_size`` x ``seq_len`` of
 64x64x3 pixels, a 6-d action — WalkerWalk's): each agent is built with its own
 ``default_config(budget)`` in a fresh ``spawn`` process, trained ``warmup`` updates
@@ -29,7 +30,10 @@ TITLE = "Table 11 — training time per step and peak memory relative to Dreamer
 REFERENCE = "dreamerv3"
 AGENTS = ("dreamerv3", "dreamsac")
 LABELS = {"dreamerv3": "DreamerV3", "dreamsac": "DreamSAC"}
-UPDATES = {"smoke": 5, "cpu": 5, "paper": 20}
+UPDATES = {"smoke": 10, "cpu": 5, "paper": 20}
+#: each agent is measured this many times, alternating (A B A B): drift of a shared
+#: machine's load then reaches every agent alike
+ROUNDS = 2
 
 
 def _vm(field: str) -> float:
@@ -96,11 +100,21 @@ def measure_one(config: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def measure(config: Mapping[str, Any]) -> dict[str, Any]:
-    """Every agent of ``config['agents']`` measured in one run (one child each)."""
+    """Every agent of ``config['agents']`` measured in one run: ``rounds`` children each,
+    alternating between agents; times pooled (median), memory the largest peak."""
+    runs: dict[str, list] = {a: [] for a in config["agents"]}
+    for _ in range(int(config.get("rounds", 1))):
+        for a in config["agents"]:
+            runs[a].append(run_in_fresh_process("leaderboard.table11:measure_one",
+                                                {**config, "agent": a}))
+    import numpy as np
     per = {}
-    for a in config["agents"]:
-        per[a] = run_in_fresh_process("leaderboard.table11:measure_one",
-                                      {**config, "agent": a})
+    for a, rs in runs.items():
+        times = [t for r in rs for t in r["s_per_update_all"]]
+        if len({(r["memory_kind"], tuple(r["batch"])) for r in rs}) != 1:
+            raise RuntimeError(f"{a}: rounds measured unlike each other: {rs}")
+        per[a] = {**rs[0], "s_per_update_all": times, "s_per_update": float(np.median(times)),
+                  "peak_mib": max(r["peak_mib"] for r in rs), "rounds": len(rs)}
     import platform
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs"
     try:
@@ -118,7 +132,8 @@ def measurements(ctx: Context) -> list[Measurement]:
     if REFERENCE not in agents:
         agents = [REFERENCE]   # unavailable: the job is reported as such, never run
     cfg = {"budget": ctx.budget, "agents": agents, "action_dim": 6, "seed": 0,
-           "warmup": 2, "updates": UPDATES.get(ctx.budget, 5), "device": "auto"}
+           "warmup": 2, "updates": UPDATES.get(ctx.budget, 5), "device": "auto",
+           "rounds": ROUNDS}
     return [Measurement(NAME, "step_time_memory", "leaderboard.table11:measure", ctx.budget,
                         0, cfg, tuple(agents))]
 
@@ -180,9 +195,9 @@ def render(ctx: Context, measurements_: list[Measurement]) -> R.TableOutput:
         extra.append(f"The --set overrides ({R.fmt_overrides(ctx.extra)}) do not reach this "
                      f"measurement: each agent runs its own default_config(budget).")
     what = ("one side-by-side measurement, not a mean over seeds — one run (seed "
-            f"{m.seed}) measures every agent, one after the other; a ratio is the agent's "
-            "median time per update (its peak memory) over DreamerV3's in that same run, "
-            "with no interval.")
+            f"{m.seed}) measures every agent in fresh processes, alternating between agents "
+            f"({ROUNDS} rounds); a ratio is the agent's median time per update (its largest "
+            "peak memory) over DreamerV3's in that same run, with no interval.")
     md = (R.header(TITLE, ctx.budget, [m.seed], extra, ours=what) + "\n"
           + R.markdown_table(headers, body))
     labels, ours, paper = [], [], []

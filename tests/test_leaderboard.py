@@ -519,3 +519,20 @@ def test_repeated_seeds_and_unknown_tasks_exit_2(tmp_path, capsys, argv, message
                str(tmp_path / "r.sqlite"), "--out-dir", str(tmp_path / "out"), *argv])
     assert rc == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_table11_alternates_agents_and_pools_their_rounds(monkeypatch):
+    from leaderboard import table11
+    calls = []
+
+    def fake(func, config):
+        calls.append(config["agent"])
+        k = calls.count(config["agent"])          # this agent's round: 1, 2
+        return {"s_per_update_all": [0.1 * k, 0.3 * k], "s_per_update": 0.2 * k,
+                "peak_mib": 10.0 * k, "memory_kind": "rss", "batch": [4, 16]}
+    monkeypatch.setattr(table11, "run_in_fresh_process", fake)
+    out = table11.measure({"agents": ["dreamerv3", "dreamsac"], "rounds": 2, "updates": 2})
+    assert calls == ["dreamerv3", "dreamsac", "dreamerv3", "dreamsac"]
+    d = out["agents"]["dreamsac"]
+    assert d["s_per_update_all"] == pytest.approx([0.1, 0.3, 0.2, 0.6])
+    assert d["s_per_update"] == pytest.approx(0.25) and d["peak_mib"] == 20.0
