@@ -29,9 +29,12 @@ COLUMNS = (("DreamerV3+RND", "dreamerv3-rnd", ZERO_SHOT),
 
 
 def ood_envs(tasks: list[str] | None = None) -> list[str]:
+    """The catalog's OOD envs, grouped by task (the catalog's task order, then its
+    variant order), optionally only those of ``tasks``."""
     from ood_suite import catalog
-    return [e.env_id for e in catalog.ENTRIES if e.variant not in ("Train", "DistTrain")
-            and (not tasks or e.task in tasks)]
+    order = {t: i for i, t in enumerate(catalog.TASKS)}
+    return [e.env_id for e in sorted(catalog.ENTRIES, key=lambda e: order[e.task])
+            if e.variant not in ("Train", "DistTrain") and (not tasks or e.task in tasks)]
 
 
 def cells(ctx: Context) -> list[Cell]:
