@@ -1,7 +1,7 @@
 """Budgets as data: how long each phase runs and how the runner trains.
 
 A budget is a dict of the fields below. ``smoke`` makes a full grid job run in about a
-minute on 2 CPU cores (CI), ``cpu`` learns in hours on the same machine, ``paper`` is
+minute on 2 CPU cores (CI), ``cpu`` runs a job in at most 2 hours on one core and learns, ``paper`` is
 supplementary Table 7. Any field can be overridden on the command line
 (``--set pretrain_steps=5000``); an agent's ``default_config`` may override the training
 fields (not the protocol fields: every agent gets the same interaction budget).
@@ -71,14 +71,17 @@ BUDGETS: dict[str, dict[str, Any]] = {
         **_TABLE7_AGENT,
         "checkpoint_every": 500, "log_every": 250, "replay_chunk": 1024,
     },
-    # Learning in hours on 2 cores: ~1.5e5 env steps per job, small batches.
+    # One job in at most 2 h on one core with one torch thread (measured: BENCHMARK.md,
+    # "Budgets"): 3e4 env steps of interaction, the oracle's equal to pretraining +
+    # adaptation; batch and train ratio of the agents' `small` preset (16 x 32, 32).
+    # DreamerV3 from pixels on WalkerWalk is clearly above random after 3e4 steps.
     "cpu": {
-        "pretrain_steps": 100_000, "adapt_steps": 50_000, "scratch_steps": 150_000,
+        "pretrain_steps": 10_000, "adapt_steps": 20_000, "scratch_steps": 30_000,
         "eval_episodes": 10, "episode_steps": None,
-        "num_envs": 2, "batch_size": 16, "seq_len": 64, "train_ratio": 32.0,
-        "prefill": 2500, "replay_capacity": 150_000,
+        "num_envs": 2, "batch_size": 16, "seq_len": 32, "train_ratio": 32.0,
+        "prefill": 2500, "replay_capacity": 50_000,
         **_TABLE7_AGENT,
-        "checkpoint_every": 10_000, "log_every": 2_000, "replay_chunk": 1024,
+        "checkpoint_every": 5_000, "log_every": 1_000, "replay_chunk": 1024,
     },
     # Supplementary Table 7: 2e6 pretraining + 5e5 adaptation steps, batch 50, sequence
     # 64, lr 1e-4 (world model) / 3e-5 (actor-critic), clip 100; 1e-5 dynamics
