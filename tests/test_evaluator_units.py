@@ -1,6 +1,7 @@
 """Evaluator pieces, in-process: budgets, protocols, replay, checkpoints, runner, store."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -14,7 +15,7 @@ import ood_suite
 from ood_suite.evaluator import budgets, protocols
 from ood_suite.evaluator.agent import ADAPT_A, ADAPT_B, EVALUATE, PRETRAIN, SCRATCH, Agent
 from ood_suite.evaluator.checkpoint import CheckpointError, Checkpoints, verify
-from ood_suite.evaluator.protocols import ConfigError, JobSpec, resolve
+from ood_suite.evaluator.protocols import ConfigError, JobSpec, hashed_config, resolve
 from ood_suite.evaluator.replay import SequenceReplay
 from ood_suite.evaluator.runner import Interrupted, RunOptions, run_job
 from ood_suite.evaluator.store import ResultsStore, StoreError
@@ -368,3 +369,28 @@ def test_corrupt_results_file_is_a_clear_error_and_left_alone(tmp_path, damage):
         ResultsStore(str(p))
     assert str(p) in str(e.value) and "\n" not in str(e.value)
     assert p.read_bytes() == bytes(data)
+
+
+def test_config_hash_ignores_new_defaults_and_where_a_job_runs():
+    # a key hashes departures from the agent's defaults: an agent that gains a setting
+    # whose default keeps its behaviour (or device="auto") keeps its stored results' keys
+    class Plain(StatelessRandom):
+        @classmethod
+        def default_config(cls, budget):
+            return {"width": 8, "device": "cpu"}
+
+    class Grown(Plain):
+        @classmethod
+        def default_config(cls, budget):
+            return {"width": 8, "device": "auto", "precision": "fp32"}
+
+    spec = JobSpec("random", ENV_A, "zeroshot-a", "smoke", 0)
+    base = resolve(spec, Plain)
+    assert resolve(spec, Grown).config_hash == base.config_hash
+    moved = dataclasses.replace(spec, overrides=(("device", "cuda:1"),))
+    assert resolve(moved, Plain).config_hash == base.config_hash
+    for changed in ((("width", 16),), (("batch_size", 3),)):
+        assert resolve(dataclasses.replace(spec, overrides=changed), Plain).config_hash \
+            != base.config_hash
+    # the budget's numbers are always part of the key, even where the agent sets them
+    assert "batch_size" in hashed_config(base.config, base.config)

@@ -51,7 +51,11 @@ Declared needs (class attributes): ``obs_mode`` (what the env should emit),
 ``needs_replay`` (False: the evaluator keeps no replay and never calls ``train``),
 ``default_protocol`` (the protocol used when the command line names none, e.g. an oracle
 agent sets ``"oracle"``), and ``version`` (part of the results' code version: bump it
-when the agent's behaviour changes, so old results are not mistaken for new ones).
+when the agent's behaviour changes, so old results are not mistaken for new ones). A
+job's key hashes only the settings that depart from the agent's ``default_config``
+(and the budget's fields): the defaults are the agent's code, so changing one is a
+change of behaviour and needs a version bump; adding a setting whose default keeps the
+behaviour needs none.
 """
 from __future__ import annotations
 

@@ -166,9 +166,24 @@ def resolve_config(agent_cls: type, budget: str, overrides: tuple[tuple[str, Any
     return cfg
 
 
-def hashed_config(config: Mapping[str, Any]) -> dict[str, Any]:
-    """The part of a config that can change results (runtime fields dropped)."""
-    return {k: v for k, v in config.items() if k not in B.RUNTIME_FIELDS}
+#: agent settings that choose where a job is computed, not what: never part of its key
+RUNTIME_AGENT_KEYS = ("device", "threads")
+
+
+def hashed_config(config: Mapping[str, Any],
+                  defaults: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The part of a config that identifies a job's results.
+
+    Runtime fields are dropped. With ``defaults`` (the agent's resolved config for the
+    budget, no overrides), agent settings equal to their default are dropped too: the
+    defaults are the agent's code, which its ``version`` identifies, so a setting added
+    with a behaviour-preserving default (or ``device="auto"``) keeps every stored
+    result's key. The budget's own fields are always kept: a budget whose numbers change
+    makes other results under the same name.
+    """
+    return {k: v for k, v in config.items()
+            if k not in B.RUNTIME_FIELDS and k not in RUNTIME_AGENT_KEYS
+            and (defaults is None or k in B.FIELDS or k not in defaults or defaults[k] != v)}
 
 
 def digest(obj: Any, n: int = 16) -> str:
@@ -252,6 +267,7 @@ def resolve(spec: JobSpec, agent_cls: type | None = None) -> Job:
         raise ConfigError(f"seed {spec.seed!r}: expected an integer >= 0")
     config = resolve_config(agent_cls, spec.budget, spec.overrides)
     stages = tuple(plan(protocol, spec.env_id, config))
-    chash = digest({"config": hashed_config(config), "stages": [s.as_dict() for s in stages],
+    defaults = resolve_config(agent_cls, spec.budget)
+    chash = digest({"config": hashed_config(config, defaults), "stages": [s.as_dict() for s in stages],
                     "agent_target": target})
     return Job(spec, target, protocol, config, stages, code_version(agent_cls), chash)
