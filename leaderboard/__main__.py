@@ -31,6 +31,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--results", default=None,
                    help="results database (default runs/results.sqlite, ood-eval's)")
     p.add_argument("--runs-dir", default=None, help="default: beside --results")
+    from ood_suite.evaluator.archive import DEFAULT_DIR
+    p.add_argument("--archive", default=DEFAULT_DIR, metavar="DIR",
+                   help=f"the committed results (default {DEFAULT_DIR}/): imported into --results "
+                        "first, so a job done there is not run again")
+    p.add_argument("--no-archive", action="store_true", help="ignore the archive")
     p.add_argument("--backend", choices=("local", "ray"), default="local")
     p.add_argument("--workers", type=int, default=None,
                    help="concurrent jobs (local default 1; ray default all CPUs)")
@@ -211,8 +216,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"leaderboard: --tasks: {'unknown ' + ', '.join(bad) if bad else 'repeated'}"
                   f"; catalog tasks: {', '.join(known)}", file=sys.stderr)
             return 2
+    import shlex
     try:
-        store = ResultsStore(results)
+        store = ResultsStore(results, command=shlex.join(
+            ["python", "-m", "leaderboard", *(argv if argv is not None else sys.argv[1:])]))
+        if not a.no_archive:
+            from ood_suite.evaluator import archive
+            n, conflicts = archive.import_into(store, a.archive)
+            if n:
+                print(f"leaderboard: {n} done job(s) imported from the archive "
+                      f"{a.archive}/", file=sys.stderr)
+            for c in conflicts:
+                print(f"leaderboard: conflicting results for one job key — {c.describe()}",
+                      file=sys.stderr)
     except StoreError as e:
         print(f"leaderboard: {e}", file=sys.stderr)
         return 2

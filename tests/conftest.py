@@ -1,5 +1,14 @@
 """Shared test settings."""
+import os
+import tempfile
+
 import pytest
+
+# The repository's committed results/ must not leak into the tests' stores (ood-eval and
+# the leaderboard import it by default): every test, and every process it starts, sees
+# an empty archive unless it names one.
+os.environ["OOD_RESULTS_ARCHIVE"] = os.path.join(tempfile.mkdtemp(prefix="ood-archive-"),
+                                                 "none")
 
 
 @pytest.fixture(autouse=True)

@@ -4,6 +4,7 @@
     ood-eval --agent dreamsac --suite reacherhard --protocol zeroshot-a fewshot-b --budget cpu
     ood-eval agents                      # installed agents
     ood-eval results --csv out.csv       # the stored results as a table, and exports
+    ood-eval results --export            # add the done jobs to the committed results/
     ood-eval budgets | protocols | suites
 
 Exit codes: 0 all jobs done, 1 some job failed (the others ran), 2 bad input (unknown
@@ -65,6 +66,7 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"results database (default {DEFAULT_RESULTS})")
     r.add_argument("--runs-dir", default=None,
                    help="checkpoints, logs and TensorBoard (default: beside --results)")
+    _archive_args(r, "jobs done in it are imported into --results first and skipped")
     r.add_argument("--no-resume", action="store_true",
                    help="start unfinished jobs over: their checkpoints are deleted (done "
                         "jobs are still skipped; learning phases are still taken from the "
@@ -81,8 +83,17 @@ def _parser() -> argparse.ArgumentParser:
 
     sub.add_parser("agents", help="list the installed agents")
 
-    s = sub.add_parser("results", help="print stored results; export CSV / JSONL")
+    s = sub.add_parser("results", help="print stored results; export CSV / JSONL; add "
+                                       "done jobs to the committed archive")
     s.add_argument("--results", default=DEFAULT_RESULTS)
+    _archive_args(s, "its rows are shown beside --results'")
+    s.add_argument("--export", nargs="?", const=True, default=None, metavar="DIR",
+                   help="add the done jobs of --results (after the filters) to the archive "
+                        "(default the --archive folder); exit 1 if a job is archived with "
+                        "another value")
+    s.add_argument("--command", default=None,
+                   help="with --export: the command recorded for jobs whose row has none "
+                        "(jobs run before ood-eval recorded its command line)")
     s.add_argument("--csv", metavar="PATH", help="write the rows as CSV ('-' = stdout)")
     s.add_argument("--jsonl", metavar="PATH", help="write the rows as JSONL ('-' = stdout)")
     for col in ("agent", "env", "protocol", "budget", "status"):
@@ -99,7 +110,29 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _archive_args(p: argparse.ArgumentParser, what: str) -> None:
+    from ood_suite.evaluator.archive import DEFAULT_DIR
+    p.add_argument("--archive", default=DEFAULT_DIR, metavar="DIR",
+                   help=f"the committed results (default {DEFAULT_DIR}/ of the working "
+                        f"directory, if there): {what}")
+    p.add_argument("--no-archive", action="store_true", help="ignore the archive")
+
+
 # -- helpers ---------------------------------------------------------------------------
+def command_line(prog: str, argv: Sequence[str]) -> str:
+    import shlex
+    return shlex.join([prog, *argv])
+
+
+def report_conflicts(conflicts) -> None:
+    for c in conflicts:
+        _err(f"conflicting results for one job key — {c.describe()}")
+    if conflicts:
+        _err(f"{len(conflicts)} conflicting result(s): the same job computed twice with "
+             f"different values; the first one was kept — delete the wrong one from the "
+             f"archive or the store")
+
+
 def _err(msg: str) -> None:
     print(f"ood-eval: error: {msg}", file=sys.stderr, flush=True)
 
@@ -203,13 +236,33 @@ def cmd_suites(_: argparse.Namespace) -> int:
 
 
 def cmd_results(a: argparse.Namespace) -> int:
-    from ood_suite.evaluator import store as S
-    db = S.ResultsStore(a.results, create=False, readonly=True)
-    try:
-        rows = db.rows(agent=a.agent, env=a.env, protocol=a.protocol, budget=a.budget,
-                       status=a.status, seed=a.seeds)
-    finally:
-        db.close()
+    from ood_suite.evaluator import archive as A, store as S
+    filters = dict(agent=a.agent, env=a.env, protocol=a.protocol, budget=a.budget,
+                   status=a.status, seed=a.seeds)
+    rows, conflicts = [], []
+    have_store = os.path.exists(a.results)
+    if have_store or a.no_archive or not os.path.isdir(a.archive):
+        db = S.ResultsStore(a.results, create=False, readonly=True)
+        try:
+            rows = db.rows(**filters)
+        finally:
+            db.close()
+    if a.export:
+        if not have_store:
+            raise UsageError(f"--export: no results file at {a.results}")
+        out_dir = a.archive if a.export is True else a.export
+        rep = A.export(rows, out_dir, a.command)
+        print(f"ood-eval: archive {out_dir}: {rep.added} job(s) added, {rep.unchanged} "
+              f"already there, {len(rep.conflicts)} conflicting "
+              f"({', '.join(rep.files) or 'no done job'})", file=sys.stderr)
+        report_conflicts(rep.conflicts)
+        return EXIT_FAILED if rep.conflicts else 0
+    if not a.no_archive:
+        archived, conflicts = A.read(a.archive)
+        wanted = [r for r in archived if _matches(r, filters)]
+        rows, clash = A.merge(rows, wanted, a.archive)
+        conflicts += clash
+        rows.sort(key=lambda r: tuple(str(r[c]) for c in S.KEY_COLUMNS))
     for path, fmt in ((a.csv, S.to_csv), (a.jsonl, S.to_jsonl)):
         if path:
             text = fmt(rows)
@@ -219,6 +272,7 @@ def cmd_results(a: argparse.Namespace) -> int:
                 with open(path, "w", newline="") as f:
                     f.write(text)
                 print(f"ood-eval: wrote {len(rows)} rows to {path}", file=sys.stderr)
+    report_conflicts(conflicts)
     if a.csv == "-" or a.jsonl == "-":
         return 0
     if a.aggregate:
@@ -226,6 +280,14 @@ def cmd_results(a: argparse.Namespace) -> int:
     else:
         _print(S.format_table(rows) if rows else f"no results in {a.results}")
     return 0
+
+
+def _matches(row, filters) -> bool:
+    for col, want in filters.items():
+        if want is not None and want != [] and row.get(col) not in (
+                want if isinstance(want, (list, tuple)) else [want]):
+            return False
+    return True
 
 
 def build_grid(a: argparse.Namespace) -> list:
@@ -282,13 +344,20 @@ def cmd_run(a: argparse.Namespace) -> int:
     jobs = build_grid(a)
     # absolute: Ray tasks may run in another working directory
     runs_dir = os.path.abspath(a.runs_dir or os.path.dirname(os.path.abspath(a.results)))
-    db = S.ResultsStore(a.results)
+    db = S.ResultsStore(a.results, command=a.command_line)
     lock = FileLock(os.path.abspath(a.results) + ".lock")
     if not lock.acquire(timeout=0):
         db.close()
         raise UsageError(f"another ood-eval is running on {a.results} (lock "
                          f"{a.results}.lock); wait for it or use another --results")
     try:
+        if not a.no_archive:
+            from ood_suite.evaluator import archive
+            n, conflicts = archive.import_into(db, a.archive)
+            if n:
+                print(f"ood-eval: {n} done job(s) imported from the archive {a.archive}/",
+                      file=sys.stderr)
+            report_conflicts(conflicts)
         opts = run_options(a, runs_dir)
         try:
             workers = a.workers if a.workers is not None else (1 if a.backend == "local" else 0)
@@ -330,6 +399,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from ood_suite.evaluator.store import StoreError
     try:
         a = _parser().parse_args(argv)
+        a.command_line = command_line("ood-eval", argv)
         if a.cmd is None:
             _parser().print_help()
             return EXIT_USAGE

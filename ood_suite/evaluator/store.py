@@ -92,8 +92,13 @@ def _check_file(path: str) -> None:
 
 
 class ResultsStore:
-    def __init__(self, path: str, create: bool = True, readonly: bool = False):
+    """``command``: the command line recorded with every job this writer starts (the
+    archive keeps it beside the job's result)."""
+
+    def __init__(self, path: str, create: bool = True, readonly: bool = False,
+                 command: str | None = None):
         self.path = path
+        self.command = command
         _check_file(path)
         exists = os.path.exists(path)
         if not exists and not create:
@@ -178,7 +183,8 @@ class ResultsStore:
                     job_dir = excluded.job_dir, host = excluded.host,
                     attempts = attempts + 1, started_at = excluded.started_at,
                     finished_at = NULL, {_RESULT_NULLS}""",
-            (*k, json.dumps(config, default=str), job_dir, socket.gethostname(), now, now))
+            (*k, json.dumps({**config, "command": self.command} if self.command else config,
+                            default=str), job_dir, socket.gethostname(), now, now))
 
     def mark_done(self, key: Iterable[Any], result: Mapping[str, Any]) -> None:
         k = self._key_params(key)
@@ -201,6 +207,36 @@ class ResultsStore:
              result.get("job_dir"), time.time(), *k))
         if cur.rowcount != 1:
             raise StoreError(f"job {k} was never marked running in {self.path}")
+
+    def put_done(self, row: Mapping[str, Any]) -> None:
+        """Store a done result made elsewhere (an archived row, see ``archive``): inserted,
+        or replacing this key's running or failed row; a done row is never overwritten."""
+        k = self._key_params(tuple(row[c] for c in KEY_COLUMNS))
+        cols = ("return_mean", "return_std", "success_rate", "episodes", "env_steps",
+                "updates", "wall_s")
+        blobs = {c: json.dumps(row.get(c), default=float) if row.get(c) is not None else None
+                 for c in ("metrics", "phases", "versions")}
+        config = dict(row.get("config") or {})
+        if row.get("command"):
+            config["command"] = row["command"]
+        now = time.time()
+        self.db.execute(
+            f"""INSERT INTO jobs ({', '.join(KEY_COLUMNS)}, status, {', '.join(cols)},
+                                  metrics, phases, versions, config, completions,
+                                  created_at, finished_at)
+                VALUES ({', '.join('?' * len(KEY_COLUMNS))}, 'done',
+                        {', '.join('?' * len(cols))}, ?, ?, ?, ?, 1, ?, ?)
+                ON CONFLICT ({', '.join(KEY_COLUMNS)}) DO UPDATE SET
+                    status = 'done', error = NULL,
+                    {', '.join(f'{c} = excluded.{c}' for c in cols)},
+                    metrics = excluded.metrics, phases = excluded.phases,
+                    versions = excluded.versions, config = excluded.config,
+                    job_dir = NULL, host = NULL, completions = completions + 1,
+                    finished_at = excluded.finished_at
+                WHERE jobs.status != 'done'""",
+            (*k, *(row.get(c) for c in cols), blobs["metrics"], blobs["phases"],
+             blobs["versions"], json.dumps(config, default=str), now,
+             row.get("finished_at") or now))
 
     def mark_failed(self, key: Iterable[Any], error: str) -> None:
         k = self._key_params(key)
