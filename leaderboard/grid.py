@@ -54,6 +54,7 @@ class Cell:
     env: str
     protocol: str | None = None                 # None: the agent's default protocol
     overrides: tuple[tuple[str, Any], ...] = ()
+    seeds: tuple[int, ...] | None = None        # None: the table's seeds
 
 
 @dataclass
@@ -97,7 +98,7 @@ def resolve_cells(cells: Iterable[Cell], budget: str, seeds: Sequence[int],
         try:
             jobs = [P.resolve(P.JobSpec(cell.agent, cell.env, proto, budget, int(s),
                                         tuple(extra) + tuple(cell.overrides)), cls)
-                    for s in seeds]
+                    for s in (seeds if cell.seeds is None else cell.seeds)]
         except P.ConfigError as e:
             out.append(ResolvedCell(cell, reason=f"cannot configure {cell.agent}: {e}",
                                     protocol=proto))

@@ -180,6 +180,39 @@ def bar_figure(path: str, title: str, labels: Sequence[str],
     return path
 
 
+def grouped_bar_figure(path: str, title: str, groups: Sequence[str],
+                       series: Mapping[str, Sequence[Estimate | None]],
+                       ylabel: str = "score") -> str:
+    """One group of bars per label, one bar per series (mean, interval as error bar);
+    a series without a value in a group leaves its slot empty."""
+    plt = _plt()
+    names = list(series)
+    width = 0.8 / max(len(names), 1)
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.25 * len(groups) * len(names) + 2.5), 3.8))
+    for k, name in enumerate(names):
+        xs, ys, err = [], [], [[], []]
+        for x, est in enumerate(series[name]):
+            if est is None:
+                continue
+            xs.append(x - 0.4 + width * (k + 0.5))
+            ys.append(est.mean)
+            err[0].append(est.mean - est.lo if est.lo is not None else 0.0)
+            err[1].append(est.hi - est.mean if est.hi is not None else 0.0)
+        label = name + ("" if xs else " (no result yet)")
+        ax.bar(xs, ys, width, yerr=err if xs else None, capsize=2, label=label,
+               color=plt.get_cmap("tab10")(k % 10))
+    ax.set_xticks(range(len(groups)))
+    ax.set_xticklabels(groups, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def interval_figure(path: str, title: str, ests: Mapping[str, Estimate], xlabel: str) -> str:
     plt = _plt()
     names = list(ests)

@@ -1,0 +1,165 @@
+"""The OOD gap of trained agents: each task's Train env and its shifts, per agent.
+
+The benchmark's question in one table: how well does an agent do where it was trained,
+and how much of that does it keep when one axis moves? Rows are a task's ``Train`` and
+the shifted envs (UnseenView, UnseenGravity, UnseenFriction share one pretraining per
+agent and seed; UnseenDist is paired with its own DistTrain). Columns:
+
+- the random agent (``evaluate`` protocol: no learning) — the floor;
+- DreamerV3+RND and DreamSAC, each under both readings of the paper's protocol:
+  zero-shot (``zeroshot-a``: pretraining and Opt A adaptation on Train, the target never
+  seen — §8.1–8.2) and Opt B on the target (``fewshot-b``: Algorithm 1 lines 19–21);
+- the oracle (DreamerV3 trained from scratch on the target, §8.1) — one seed per target.
+
+Three views: the absolute score (DMC return, Fetch success rate), the *retention* —
+score on the env / score on the task's Train env, per training seed (how much of its
+Train score an agent keeps; 1 is no gap; for UnseenDist against the Train score of the
+same agent and protocol, trained on Train) — and across envs the IQM (rliable) of the
+normalised score (DMC return / 1000, Fetch success) and of the retention.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from leaderboard import render as R
+from leaderboard import stats as S
+from leaderboard.common import (Context, cell_text, describe_cells, dmc_scale, missing_reason,
+                                read_all, short_env)
+from leaderboard.grid import Cell
+
+NAME = "gap"
+TITLE = "The OOD gap — trained agents on Train and its shifts"
+DEFAULT_TASKS = ("WalkerWalk", "ReacherHard", "CheetahRun")
+VARIANTS = ("Train", "UnseenView", "UnseenGravity", "UnseenFriction", "UnseenDist")
+#: (column, agent, protocol, seeds: "all" of the table's or "first" only)
+COLUMNS = (("Random", "random", "evaluate", "first"),
+           ("DreamerV3+RND zero-shot", "dreamerv3-rnd", "zeroshot-a", "all"),
+           ("DreamerV3+RND Opt B", "dreamerv3-rnd", "fewshot-b", "all"),
+           ("DreamSAC zero-shot", "dreamsac", "zeroshot-a", "all"),
+           ("DreamSAC Opt B", "dreamsac", "fewshot-b", "all"),
+           ("Oracle", "oracle", "oracle", "first"))
+
+
+def envs(tasks) -> list[str]:
+    """Each task's envs of :data:`VARIANTS` that the catalog has, task by task."""
+    from ood_suite import catalog
+    have = {(e.task, e.variant): e.env_id for e in catalog.ENTRIES}
+    return [have[(t, v)] for t in tasks for v in VARIANTS if (t, v) in have]
+
+
+def tasks_of(ctx: Context) -> list[str]:
+    return list(ctx.tasks or DEFAULT_TASKS)
+
+
+def cells(ctx: Context) -> list[Cell]:
+    first = tuple(ctx.seeds[:1])
+    return [Cell(env, col, agent, env, proto, seeds=first if which == "first" else None)
+            for env in envs(tasks_of(ctx)) for col, agent, proto, which in COLUMNS]
+
+
+def _train_of(env: str) -> str:
+    """The task's Train env: the reference of every retention."""
+    from ood_suite import catalog
+    task = catalog.entry(env).task
+    return next(e.env_id for e in catalog.ENTRIES if e.task == task and e.variant == "Train")
+
+
+def _retention(results, env: str, col: str) -> list[float | None]:
+    """Per training seed: score on ``env`` / score on the task's Train env (None if either is
+    missing or the Train score is not positive)."""
+    here, train = results[(env, col)], results[(_train_of(env), col)]
+    out = []
+    for v, t in zip(here.values, train.values):
+        out.append(v / t if v is not None and t is not None and t > 0 else None)
+    return out
+
+
+def _aggregates(ctx: Context, results, ood: list[str]) -> tuple[list[str], list[str], dict]:
+    """IQM over (seeds x OOD envs) of the normalised score and of the retention, on the
+    envs where every column that has results has all of its seeds."""
+    mats, keeps, why = {}, {}, {}
+    for col, *_ in COLUMNS:
+        n = len(results[(ood[0], col)].values) if ood else 0
+        m = np.full((n, len(ood)), np.nan)
+        k = np.full((n, len(ood)), np.nan)
+        for j, env in enumerate(ood):
+            cr = results[(env, col)]
+            for i, v in enumerate(cr.values):
+                if v is not None:
+                    m[i, j] = v / 1000.0 if S.family_of(env) == "dmc" else v
+            for i, r in enumerate(_retention(results, env, col)):
+                if r is not None:
+                    k[i, j] = r
+        if n and not np.isnan(m).all():
+            mats[col], keeps[col] = m, k
+        else:
+            why[col] = missing_reason(results[(ood[0], col)]) if ood else "no env"
+    lines = ["#### Across the shifted envs (IQM, rliable)", ""]
+    for col, reason in why.items():
+        lines.append(f"- **{col}**: not in the aggregates ({reason}).")
+    summary: dict = {"excluded": why}
+    mask = S.complete_tasks(mats) if mats else np.zeros(len(ood), bool)
+    used = [e for e, u in zip(ood, mask) if u]
+    summary["envs_used"] = used
+    figs: list[str] = []
+    if not used:
+        lines.append("- No shifted env has every seed of the columns with results: no "
+                     "aggregate yet.")
+        return lines, figs, summary
+    lines.append(f"- Envs used ({len(used)} of {len(ood)}: those where every column with "
+                 f"results has all its seeds): {', '.join(map(short_env, used))}.")
+    score = S.iqm_estimates({c: m[:, mask] for c, m in mats.items()}, reps=ctx.reps)
+    kept = {c: k[:, mask] for c, k in keeps.items() if not np.isnan(k[:, mask]).any()}
+    retention = S.iqm_estimates(kept, reps=ctx.reps) if kept else {}
+    summary["iqm"] = {c: e.as_dict() for c, e in score.items()}
+    summary["iqm_retention"] = {c: e.as_dict() for c, e in retention.items()}
+    rows = [[c, R.fmt_est(score[c], 3),
+             R.fmt_est(retention.get(c), 2, missing_reason="a Train score is missing or 0"),
+             f"{mats[c].shape[0]} × {len(used)}"] for c in score]
+    lines += ["", R.markdown_table(["agent", "IQM normalised score [95 % CI]",
+                                    "IQM retention [95 % CI]", "runs × envs"], rows)]
+    figs.append(R.interval_figure(ctx.fig("gap_iqm.png"),
+                                  f"IQM over shifted envs, budget {ctx.budget}", score,
+                                  "IQM of normalised score (DMC return / 1000)"))
+    return lines, figs, summary
+
+
+def render(ctx: Context, resolved) -> R.TableOutput:
+    all_envs = envs(tasks_of(ctx))
+    results = read_all(ctx, resolved)
+    ood = [e for e in all_envs if _train_of(e) != e]
+    headers = ["env"] + [c for c, *_ in COLUMNS]
+    absolute, kept = [], []
+    for env in all_envs:
+        fetch = S.family_of(env) == "fetch"
+        absolute.append([short_env(env) + (" — success rate" if fetch else "")]
+                        + [cell_text(results[(env, c)], ctx, 2 if fetch else 1)
+                           for c, *_ in COLUMNS])
+        if env in ood:
+            row = [f"{short_env(env)} / {short_env(_train_of(env))}"]
+            for c, *_ in COLUMNS:
+                est = S.cell_estimate([r for r in _retention(results, env, c)
+                                       if r is not None], reps=ctx.reps)
+                row.append(R.fmt_est(est, 2, missing_reason="needs both scores"))
+            kept.append(row)
+    extra = [f"Cells: DMC return ({dmc_scale(resolved)}), Fetch success rate (0–1). Tasks: "
+             f"{', '.join(tasks_of(ctx))}. Random and the oracle run the first seed only "
+             f"(the oracle trains one model per target). Agents: "
+             + "; ".join(describe_cells(resolved, ctx.extra)) + ".",
+             "Protocols: the supplementary names both a strict zero-shot protocol "
+             "(§8.1–8.2) and Opt B on the target (Algorithm 1, lines 19–21) without saying "
+             "which one its tables use; both are shown, labelled. Camera: each task's own "
+             "(BENCHMARK.md)."]
+    md = (R.header(TITLE, ctx.budget, ctx.seeds, extra, ctx.extra) + "\n"
+          + "#### Score\n\n" + R.markdown_table(headers, absolute)
+          + "\n\n#### Retention: score on the shifted env / score on the task's Train env "
+            "(per training seed, same agent and protocol; 1 = no gap)\n\n" + R.markdown_table(headers, kept) + "\n\n")
+    agg, figs, summary = _aggregates(ctx, results, ood)
+    md += "\n".join(agg) + "\n"
+    labels = [short_env(e) for e in all_envs]
+    series = {c: [S.cell_estimate(results[(e, c)].done_values, reps=ctx.reps)
+                  for e in all_envs] for c, *_ in COLUMNS}
+    figs.insert(0, R.grouped_bar_figure(ctx.fig("gap_scores.png"),
+                                        f"Score per env, budget {ctx.budget}", labels,
+                                        series, "DMC return"))
+    return R.TableOutput(NAME, md, figs, summary)

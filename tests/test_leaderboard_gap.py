@@ -1,0 +1,107 @@
+"""The OOD-gap table (trained agents on Train and its shifts) and LEADERBOARD.md's
+per-budget sections, rendered from a fixture store with known values."""
+from __future__ import annotations
+
+import os
+import types
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+pytest.importorskip("rliable")
+
+from ood_suite.evaluator.store import ResultsStore  # noqa: E402
+
+from leaderboard import gap, grid  # noqa: E402
+from leaderboard.__main__ import read_sections, run_table, write_leaderboard  # noqa: E402
+from leaderboard.common import Context  # noqa: E402
+
+SEEDS = [0, 1]
+
+
+def train_score(agent: str, seed: int) -> float:
+    return {"oracle": 800.0, "random": 30.0}.get(agent, 400.0 + 100.0 * seed)
+
+
+#: fraction of its Train score each agent keeps on every shifted env
+KEEPS = {"dreamerv3-rnd": 0.5, "oracle": 0.75, "random": 1.0}
+
+
+@pytest.fixture(scope="module")
+def ctx(tmp_path_factory):
+    d = tmp_path_factory.mktemp("gap")
+    store = ResultsStore(str(d / "r.sqlite"))
+    c = Context("cpu", SEEDS, store, grid.MeasurementStore(store), str(d / "r.sqlite"),
+                str(d / "runs"), str(d / "figs"), 200, (), ["WalkerWalk"])
+    for rc in grid.resolve_cells(gap.cells(c), "cpu", SEEDS):
+        assert rc.reason is None, rc.reason
+        for job in rc.jobs:
+            agent = job.spec.agent
+            if agent == "dreamsac" or (agent == "dreamerv3-rnd"
+                                       and rc.protocol == "fewshot-b") \
+                    or store.get(job.key) is not None:
+                continue                                   # left missing on purpose
+            ret = train_score(agent, job.spec.seed)
+            if not job.spec.env_id.endswith("-Train-v0"):
+                ret *= KEEPS[agent]
+            store.mark_running(job.key, job.to_dict())
+            store.mark_done(job.key, {"metrics": {"return_mean": ret, "episodes": 10},
+                                      "phases": []})
+    yield c
+    store.close()
+
+
+def test_random_and_the_oracle_run_one_seed_the_learners_all(ctx):
+    rs = grid.resolve_cells(gap.cells(ctx), "cpu", SEEDS)
+    seeds = {(r.cell.col, r.cell.env): [j.spec.seed for j in r.jobs] for r in rs}
+    env = "OOD/WalkerWalk-UnseenView-v0"
+    assert seeds[("Random", env)] == [0] and seeds[("Oracle", env)] == [0]
+    assert seeds[("DreamSAC Opt B", env)] == [0, 1]
+    protos = {r.cell.col: r.protocol for r in rs}
+    assert protos["DreamSAC zero-shot"] == "zeroshot-a" and protos["DreamSAC Opt B"] == \
+        "fewshot-b" and protos["Random"] == "evaluate"
+    assert [e.split("-")[1] for e in gap.envs(["WalkerWalk"])] == list(gap.VARIANTS)
+
+
+def test_scores_retention_and_aggregates_from_known_values(ctx):
+    out, counts = run_table("gap", ctx, run=False)
+    md = out.markdown
+    assert counts["ran"] == 0 and counts["unavailable_cells"] == 0
+    score, retention = md.split("#### Retention")[0], md.split("#### Retention")[1]
+    row = next(x for x in score.splitlines() if x.startswith("| WalkerWalk-Train "))
+    assert "450.0 [400.0, 500.0] (n=2)" in row            # RND on Train, seeds 400 / 500
+    assert "800.0 (no CI, n=1)" in row                    # the oracle's one seed
+    view = next(x for x in retention.splitlines()
+                if x.startswith("| WalkerWalk-UnseenView / WalkerWalk-Train"))
+    assert "0.50 [0.50, 0.50] (n=2)" in view and "0.75 (no CI, n=1)" in view
+    dist = next(x for x in retention.splitlines() if x.startswith("| WalkerWalk-UnseenDist"))
+    assert "/ WalkerWalk-Train " in dist and "0.50 [0.50, 0.50] (n=2)" in dist
+    assert "— missing (2 of 2 seeds not run yet)" in row  # DreamSAC: never a 0
+    assert " 0.0 " not in md
+    agg = md.split("#### Across the shifted envs")[1]
+    assert "**DreamSAC zero-shot**: not in the aggregates" in agg
+    iqm = next(x for x in agg.splitlines() if x.startswith("| DreamerV3+RND zero-shot"))
+    # 4 envs x seeds 0, 1 at half of 400 / 500: IQM of 200 / 250 (x4 each) is 0.225
+    assert "| 0.225 [" in iqm and "| 0.50 [0.50, 0.50]" in iqm and "2 × 4" in iqm
+    assert all(os.path.exists(f) for f in out.figures) and len(out.figures) == 2
+
+
+def test_leaderboard_sections_keep_the_other_budgets(ctx, tmp_path):
+    path = str(tmp_path / "LEADERBOARD.md")
+    out, _ = run_table("gap", ctx, run=False)
+
+    def write(budget, text):
+        a = types.SimpleNamespace(budget=budget, tasks=None, render_only=[])
+        out.markdown = text
+        write_leaderboard(path, [out], a, SEEDS, ["a line"], 1.0, ["gap", "--budget", budget])
+    write("smoke", "SMOKE TABLES")
+    write("cpu", "CPU TABLES v1")
+    write("cpu", "CPU TABLES v2")
+    text = open(path).read()
+    assert text.count("# Leaderboard") == 1
+    sections = read_sections(path)
+    assert list(sections) == ["cpu", "smoke"]                 # trained results first
+    assert "CPU TABLES v2" in sections["cpu"] and "v1" not in text
+    assert "SMOKE TABLES" in sections["smoke"]
+    assert "](#budget-cpu--trained-agents)" in text
+    assert "python -m leaderboard gap --budget cpu" in sections["cpu"]
