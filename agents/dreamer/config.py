@@ -25,6 +25,8 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
+from ood_suite.evaluator.agent import job_config_keys
+
 __all__ = ["DEFAULTS", "PRESETS", "BUDGETS", "resolve_config"]
 
 DEFAULTS: dict[str, Any] = {
@@ -100,16 +102,6 @@ BUDGETS: dict[str, str] = {"smoke": "tiny", "cpu": "small", "paper": "paper"}
 DATA_KEYS = ("batch_size", "seq_len", "train_ratio")
 
 
-def _evaluator_keys() -> set[str]:
-    """Keys the evaluator puts in every job config (budget fields, obs_mode, env_kwargs)."""
-    keys = {"obs_mode", "env_kwargs", "budget"}
-    try:
-        from ood_suite.evaluator.budgets import FIELDS
-    except ImportError:  # an evaluator without budgets: accept only ours
-        return keys
-    return keys | set(FIELDS)
-
-
 def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None = None, *,
                    defaults: Mapping[str, Any] | None = None,
                    presets: Mapping[str, Mapping[str, Any]] | None = None,
@@ -134,7 +126,7 @@ def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None =
     budgets = BUDGETS if budgets is None else budgets
     config = dict(config or {})
     budget = budget or config.get("budget")
-    unknown = sorted(set(config) - set(defaults) - _evaluator_keys())
+    unknown = sorted(set(config) - set(defaults) - job_config_keys())
     if unknown:
         raise ValueError(f"unknown {label} config keys: {unknown}")
     if budget is not None and budget not in budgets:

@@ -79,6 +79,15 @@ EXPLORE = "explore"
 EVAL = "eval"
 
 
+
+#: every key the evaluator itself puts in a job's config (the budget's fields, the
+#: observation mode, the env kwargs of every stage and of the target's stages only); an
+#: agent that refuses unknown config keys accepts these (its own keys come on top)
+def job_config_keys() -> frozenset[str]:
+    from ood_suite.evaluator.budgets import FIELDS
+    return frozenset(FIELDS) | {"obs_mode", "env_kwargs", "target_env_kwargs"}
+
+
 class Agent(abc.ABC):
     """Base class of every agent the evaluator can score."""
 

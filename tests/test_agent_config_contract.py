@@ -1,0 +1,36 @@
+"""Every reference agent accepts every key the evaluator puts in a job's config."""
+from __future__ import annotations
+
+import gymnasium as gym
+import pytest
+
+import ood_suite  # noqa: F401  (registers the IDs)
+from ood_suite.evaluator.agent import job_config_keys
+from ood_suite.evaluator.protocols import JobSpec, resolve
+
+REFERENCE = ("random", "dreamerv3", "oracle", "dreamerv3-rnd", "dreamerv3-icm",
+             "dreamerv3-p2e", "dreamsac")
+ENV = "OOD/ReacherHard-UnseenGravity-v0"
+
+
+@pytest.fixture(scope="module")
+def spaces():
+    env = gym.make(ENV)
+    yield env.observation_space, env.action_space
+    env.close()
+
+
+@pytest.mark.parametrize("agent", REFERENCE)
+def test_reference_agents_take_a_target_severity_override(agent, spaces):
+    # the README's severity sweep: --set 'target_env_kwargs={"gravity_scale": 1.25}'
+    job = resolve(JobSpec(agent, ENV, "oracle" if agent == "oracle" else "zeroshot-a",
+                          "smoke", 0, (("target_env_kwargs", {"gravity_scale": 1.25}),)))
+    assert job.config["target_env_kwargs"] == {"gravity_scale": 1.25}
+    from ood_suite.evaluator import registry
+    registry.load(agent)(*spaces, job.config, 0)      # the old resolver raised here
+
+
+def test_the_contract_names_what_the_evaluator_adds():
+    keys = job_config_keys()
+    assert {"obs_mode", "env_kwargs", "target_env_kwargs", "batch_size"} <= keys
+    assert "budget" not in keys                         # never put in a job's config
