@@ -186,7 +186,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     a = _parser().parse_args(argv)
-    names = list(PAPER_TABLES) if "all" in a.tables else a.tables
+    names = list(dict.fromkeys(t for n in a.tables
+                               for t in (PAPER_TABLES if n == "all" else (n,))))
     bad = [n for n in names + a.render_only if n not in TABLES]
     if bad:
         print(f"leaderboard: unknown table(s) {', '.join(bad)}; available: "
@@ -225,26 +226,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         store = ResultsStore(results, command=shlex.join(
             ["python", "-m", "leaderboard", *(argv if argv is not None else sys.argv[1:])]))
-        if not a.no_archive:
-            from ood_suite.evaluator import archive
-            n, conflicts = archive.import_into(store, a.archive)
-            if n:
-                print(f"leaderboard: {n} done job(s) imported from the archive "
-                      f"{a.archive}/", file=sys.stderr)
-            for c in conflicts:
-                print(f"leaderboard: conflicting results for one job key — {c.describe()}",
-                      file=sys.stderr)
     except StoreError as e:
         print(f"leaderboard: {e}", file=sys.stderr)
         return 2
     lb = a.leaderboard or ("LEADERBOARD.md" if {"all", "gap"} & set(a.tables) else None)
     commit = git_stamp([a.out_dir] + ([lb] if lb else []))   # before any output is written
     lock = FileLock(os.path.abspath(results) + ".lock")
-    if not a.no_run and not lock.acquire(timeout=0):
+    locked = lock.acquire(timeout=0)
+    if not a.no_run and not locked:
         print(f"leaderboard: another ood-eval / leaderboard is writing {results}; wait for "
               f"it or pass --no-run", file=sys.stderr)
         store.close()
         return 2
+    if not a.no_archive:   # the store's single writer: only under its lock
+        if locked:
+            try:
+                import_archive(store, a.archive)
+            except StoreError as e:
+                lock.release()
+                store.close()
+                print(f"leaderboard: {e}", file=sys.stderr)
+                return 2
+        else:
+            print(f"leaderboard: {results} is being written by another process: the "
+                  f"archive {a.archive}/ is not imported, cells it holds may read missing",
+                  file=sys.stderr)
     mstore = grid.MeasurementStore(store)
     ctx = Context(a.budget, list(seeds), store, mstore, results, runs_dir, a.out_dir,
                   a.reps or stats.DEFAULT_REPS, tuple(extra), a.tasks)
@@ -281,7 +287,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                       f"to resume", file=sys.stderr)
                 return 130
     finally:
-        if not a.no_run:
+        if locked:
             lock.release()
         mstore.close()
         store.close()
@@ -290,6 +296,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                           commit=commit, versions=versions)
         print(f"leaderboard: wrote {lb}", file=sys.stderr)
     return 1 if failed else 0
+
+
+def import_archive(store, directory: str) -> None:
+    from ood_suite.evaluator import archive
+    n, conflicts = archive.import_into(store, directory)
+    if n:
+        print(f"leaderboard: {n} done job(s) imported from the archive {directory}/",
+              file=sys.stderr)
+    for c in conflicts:
+        print(f"leaderboard: conflicting results for one job key — {c.describe()}",
+              file=sys.stderr)
 
 
 def write_leaderboard(path: str, outs, a, seeds, log, wall_s: float, argv, *, extra=(),
@@ -344,13 +361,20 @@ def _anchor(section: str) -> str:
 
 
 def read_sections(path: str) -> dict[str, str]:
-    """The budget sections of an existing leaderboard file (none if it has no markers)."""
+    """The budget sections of an existing leaderboard file. A file from before sections
+    (no markers) is one section: its banner's budget's, so nothing of it is lost."""
     import re
     if not os.path.exists(path):
         return {}
     text = open(path).read()
-    return {m.group(1): m.group(2) for m in re.finditer(
+    found = {m.group(1): m.group(2) for m in re.finditer(
         r"<!-- leaderboard:(\w+):begin -->\n(.*?)\n<!-- leaderboard:\1:end -->", text, re.S)}
+    if found or not text.strip():
+        return found
+    budget = re.search(r"Budget `(\w+)`", text)
+    body = re.sub(r"\A# Leaderboard\s*\n(<!--.*?-->\s*\n)?", "", text, flags=re.S)
+    name = budget.group(1) if budget else "previous"
+    return {name: f"## Budget `{name}` — as generated before sections\n\n{body.strip()}"}
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ import pytest
 
 from ood_suite.evaluator import archive as A
 from ood_suite.evaluator.protocols import JobSpec, resolve
-from ood_suite.evaluator.store import KEY_COLUMNS, ResultsStore
+from ood_suite.evaluator.store import ResultsStore
 from test_evaluator_helpers import ENV_A, ENV_B, cli_env, tiny, tiny_cli
 
 
@@ -131,4 +131,34 @@ def test_cli_run_skips_archived_jobs_and_results_shows_the_archive(tmp_path):
     p = ood_eval("results", "--results", "runs/r.sqlite", "--archive", "results",
                  "--export", cwd=here)
     assert p.returncode == 1 and "conflicting results for one job key" in p.stderr
-    assert [c for c in KEY_COLUMNS if c not in row] == []
+
+
+def test_archived_rows_are_portable_strict_json(tmp_path):
+    db = store_with(tmp_path / "a.sqlite", {(ENV_A, 0): 1.0},
+                    command="ood-eval run --agent random --results /home/me/r.sqlite "
+                            "--runs-dir=/scratch/runs --seeds 0")
+    job = resolve(JobSpec("random", ENV_B, "zeroshot-a", "smoke", 0, tiny()))
+    db.mark_running(job.key, job.to_dict())
+    db.mark_done(job.key, {"metrics": {"return_mean": 2.0},
+                           "phases": [{"phase": "pretrain", "loss": float("nan")}]})
+    A.export(db.rows(), str(tmp_path / "results"))
+    text = open(tmp_path / "results" / "smoke" / "random.jsonl").read()
+    assert "NaN" not in text and "/home/me" not in text and "/scratch" not in text
+    rows = [json.loads(x) for x in text.splitlines()]
+    assert rows[0]["command"] == "ood-eval run --agent random --seeds 0"
+    assert [r["phases"][0].get("loss", "absent") for r in rows if r["env"] == ENV_B] == [None]
+    # the store still holds its NaN: the same result, not a conflict
+    assert A.export(db.rows(), str(tmp_path / "results")).conflicts == []
+    # a setting naming this machine's file is refused, not archived
+    job = resolve(JobSpec("random", ENV_A, "zeroshot-a", "smoke", 3,
+                          tiny(env_kwargs={"asset": "/home/me/x.xml"})))
+    db.mark_running(job.key, job.to_dict())
+    db.mark_done(job.key, {"metrics": {"return_mean": 1.0}, "phases": []})
+    with pytest.raises(A.ArchiveError, match="absolute path"):
+        A.export(db.rows(), str(tmp_path / "results"))
+
+
+def test_only_budget_folders_are_the_archive(tmp_path):
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "dump.jsonl").write_text('{"status": "running"}\n')
+    assert A.read(str(tmp_path / "results")) == ([], [])

@@ -105,3 +105,14 @@ def test_leaderboard_sections_keep_the_other_budgets(ctx, tmp_path):
     assert "SMOKE TABLES" in sections["smoke"]
     assert "](#budget-cpu--trained-agents)" in text
     assert "python -m leaderboard gap --budget cpu" in sections["cpu"]
+
+
+def test_a_leaderboard_file_from_before_sections_is_kept(ctx, tmp_path):
+    path = tmp_path / "LEADERBOARD.md"
+    path.write_text("# Leaderboard\n\n<!-- generated -->\n\n> **Budget `smoke`: these "
+                    "numbers are NOT comparable.**\n\n### Table 2\n\nOLD SMOKE CELLS\n")
+    out, _ = run_table("gap", ctx, run=False)
+    a = types.SimpleNamespace(budget="cpu", tasks=None, render_only=[])
+    write_leaderboard(str(path), [out], a, SEEDS, [], 1.0, ["gap", "--budget", "cpu"])
+    sections = read_sections(str(path))
+    assert list(sections) == ["cpu", "smoke"] and "OLD SMOKE CELLS" in sections["smoke"]

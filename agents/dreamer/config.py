@@ -125,7 +125,6 @@ def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None =
     presets = PRESETS if presets is None else presets
     budgets = BUDGETS if budgets is None else budgets
     config = dict(config or {})
-    budget = budget or config.get("budget")
     unknown = sorted(set(config) - set(defaults) - job_config_keys())
     if unknown:
         raise ValueError(f"unknown {label} config keys: {unknown}")

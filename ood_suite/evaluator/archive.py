@@ -3,7 +3,8 @@
 A results store (``runs/*.sqlite``) is local state: it lives as long as the machine. The
 archive is data kept with the code — ``results/<budget>/<agent>.jsonl``, one line per done
 job with its full key, its metrics and per-phase summaries, its resolved config, the
-library versions that ran it and the command that made it — so results made on other
+library versions that ran it and the command that made it (without the options that
+name this machine's files) — so results made on other
 machines and days combine with the local ones:
 
 - ``ood-eval results --export`` adds a store's done jobs to the archive;
@@ -22,7 +23,9 @@ export is a reviewable diff and an interrupted export leaves the old file.
 from __future__ import annotations
 
 import json
+import math
 import os
+import shlex
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping
 
@@ -65,8 +68,54 @@ def key_of(row: Mapping[str, Any]) -> tuple:
     return tuple(row[c] for c in KEY_COLUMNS)
 
 
+def finite(obj: Any) -> Any:
+    """``obj`` with every non-finite float as None: the archive is strict JSON (a NaN
+    loss in a phase summary would make the file unreadable to jq, pandas or JS)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Mapping):
+        return {k: finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite(v) for v in obj]
+    return obj
+
+
 def same_result(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
-    return all(a.get(f) == b.get(f) for f in VALUE_FIELDS)
+    return all(finite(a.get(f)) == finite(b.get(f)) for f in VALUE_FIELDS)
+
+
+#: command-line options whose values are this machine's places, not part of a result
+_LOCAL_OPTIONS = ("--results", "--runs-dir", "--archive", "--ray-address", "--out-dir",
+                  "--leaderboard")
+
+
+def portable_command(command: str | None) -> str | None:
+    """``command`` without the options that name this machine's files (the store, the
+    runs dir, the archive, the cluster): what to type elsewhere to make the same jobs."""
+    if not command:
+        return command
+    words, out, skip = shlex.split(command), [], False
+    for w in words:
+        if skip:
+            skip = False
+            continue
+        if w in _LOCAL_OPTIONS:
+            skip = True
+            continue
+        if w.split("=", 1)[0] in _LOCAL_OPTIONS:
+            continue
+        out.append(w)
+    return shlex.join(out)
+
+
+def _absolute_paths(obj: Any, where: str = "") -> list[str]:
+    if isinstance(obj, str):
+        return [f"{where}={obj!r}"] if os.path.isabs(obj) and len(obj) > 1 else []
+    if isinstance(obj, Mapping):
+        return [p for k, v in obj.items() for p in _absolute_paths(v, f"{where}.{k}")]
+    if isinstance(obj, (list, tuple)):
+        return [p for i, v in enumerate(obj) for p in _absolute_paths(v, f"{where}[{i}]")]
+    return []
 
 
 def archived(row: Mapping[str, Any], command: str | None = None) -> dict[str, Any]:
@@ -75,10 +124,10 @@ def archived(row: Mapping[str, Any], command: str | None = None) -> dict[str, An
     out = {f: row.get(f) for f in ROW_FIELDS}
     recorded = (row.get("config") or {}).get("command") if isinstance(row.get("config"),
                                                                       Mapping) else None
-    out["command"] = row.get("command") or recorded or command
+    out["command"] = portable_command(row.get("command") or recorded or command)
     if isinstance(out["config"], Mapping):
         out["config"] = {k: v for k, v in out["config"].items() if k != "command"}
-    return out
+    return finite(out)
 
 
 def path_for(directory: str, row: Mapping[str, Any]) -> str:
@@ -87,9 +136,14 @@ def path_for(directory: str, row: Mapping[str, Any]) -> str:
 
 
 def _files(directory: str) -> list[str]:
+    """The archive's files: ``<budget>/*.jsonl`` for the known budgets (other files in
+    the folder, e.g. a JSONL dump of a store, are not the archive's)."""
+    from ood_suite.evaluator.budgets import BUDGETS
     out = []
-    for root, _, names in os.walk(directory):
-        out += [os.path.join(root, n) for n in names if n.endswith(".jsonl")]
+    for budget in BUDGETS:
+        d = os.path.join(directory, budget)
+        if os.path.isdir(d):
+            out += [os.path.join(d, n) for n in os.listdir(d) if n.endswith(".jsonl")]
     return sorted(out)
 
 
@@ -159,8 +213,28 @@ class ExportReport:
 
 def export(rows: Iterable[Mapping[str, Any]], directory: str = DEFAULT_DIR,
            command: str | None = None) -> ExportReport:
-    """Add the done rows of ``rows`` to the archive in ``directory``."""
+    """Add the done rows of ``rows`` to the archive in ``directory`` (under a lock, so
+    concurrent exports lose nothing). A row holding an absolute path (e.g.
+    ``--set weights=/home/...``) is refused: the archive is read on other machines."""
+    from ood_suite.evaluator.checkpoint import FileLock
     done = [archived(r, command) for r in rows if r.get("status") == "done"]
+    for row in done:
+        words = [w.split("=", 1)[-1] for w in shlex.split(row["command"] or "")]
+        bad = _absolute_paths({"config": row["config"], "metrics": row["metrics"],
+                               "command": words})
+        if bad:
+            raise ArchiveError(f"{row['agent']} {row['env']} seed {row['seed']}: refusing "
+                               f"to archive this machine's absolute path(s) "
+                               f"{', '.join(bad[:3])} — rerun with relative paths")
+    lock = FileLock(os.path.join(directory, ".lock"))
+    lock.acquire()
+    try:
+        return _export(done, directory)
+    finally:
+        lock.release()
+
+
+def _export(done: list[dict[str, Any]], directory: str) -> ExportReport:
     by_file: dict[str, list[dict]] = {}
     for row in done:
         by_file.setdefault(path_for(directory, row), []).append(row)
@@ -185,7 +259,8 @@ def _write(path: str, rows: list[dict[str, Any]]) -> None:
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "w") as f:
         for r in rows:
-            f.write(json.dumps(r, sort_keys=True, default=float) + "\n")
+            f.write(json.dumps(finite(r), sort_keys=True, default=float, allow_nan=False)
+                    + "\n")
     os.replace(tmp, path)
 
 

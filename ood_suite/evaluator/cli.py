@@ -248,6 +248,9 @@ def cmd_results(a: argparse.Namespace) -> int:
         finally:
             db.close()
     if a.export:
+        if a.csv or a.jsonl or a.aggregate or a.no_archive:
+            raise UsageError("--export writes the archive only: give --csv, --jsonl, "
+                             "--aggregate and --no-archive without it")
         if not have_store:
             raise UsageError(f"--export: no results file at {a.results}")
         out_dir = a.archive if a.export is True else a.export
