@@ -179,7 +179,7 @@ def test_symmetry_reward_and_running_std_normalisation():
     e = torch.tensor([[1.0, 0.0], [3.0, -1.0], [2.0, -1.0]])    # [H+1, N]
     r = symmetry_reward(_Dyn(None), {"e": e})
     assert torch.equal(r, torch.tensor([[2.0, 1.0], [1.0, 0.0]]))
-    stream = AnnealedSymmetry(rnd=None)
+    stream = AnnealedSymmetry(rnd=None, source="imagined")
     assert stream.w == 1.0
     g = torch.Generator().manual_seed(0)
     outs, raws = [], []
@@ -199,7 +199,7 @@ def test_eq17_mix_of_the_two_normalised_rewards():
     class FakeRND(torch.nn.Module):
         def reward(self, traj):
             return torch.full((2, 3), 4.0)
-    s = AnnealedSymmetry(FakeRND())
+    s = AnnealedSymmetry(FakeRND(), source="imagined")
     traj = type("T", (), {"dynamics": _Dyn(None),
                           "state": {"e": torch.tensor([[0.0] * 3, [1.0] * 3, [3.0] * 3])}})
     s.w = 0.0
@@ -248,7 +248,9 @@ def test_kl_stop_gradient_directions():
     groups = wm.param_groups()
     ham = list(wm.dynamics.ham.parameters()) + list(wm.dynamics.prior_std.parameters())
     enc = groups["encoder"]
-    assert _grads(dyn, ham) > 0 and _grads(dyn, enc) == 0.0      # L_dyn trains the prior
+    # DreamerV3's path (issue 15): L_dyn trains the prior and, through Z_{t-1}, the encoder
+    # (the old code detached Z_{t-1}: its gradient on the encoder was exactly 0)
+    assert _grads(dyn, ham) > 0 and _grads(dyn, enc) > 0
     assert _grads(rep, enc) > 0 and _grads(rep, ham) == 0.0      # L_rep trains the encoder
     assert _grads(dyn, list(wm.dynamics.ham.H.parameters())) > 0  # through ∂H (create_graph)
 
@@ -321,7 +323,7 @@ def test_exploration_ablations_train(exploration):
     agent = tiny(exploration=exploration)
     agent.begin_phase(PRETRAIN)
     m = agent.train(batch(reward=False))
-    assert all(np.isfinite(v) for v in m.values())
+    assert all(np.isfinite(float(v)) for v in m.values())
     if exploration != "none":
         assert "actor_loss" in m
     assert ("anneal_w" in m) == (exploration == "symmetry_only")
@@ -507,3 +509,153 @@ def test_a_chunk_starting_mid_episode_has_no_prior_at_its_first_step():
     assert float(kl[0, 0]) > 0.0 and bool((kl[:, 1:] > 0).all())
     assert torch.equal(prior["mean"][0, 0], torch.zeros_like(prior["mean"][0, 0]))
     assert torch.equal(prior["std"][0, 0], torch.ones_like(prior["std"][0, 0]))
+
+
+# --- issue 15: fidelity to Algorithm 1 ------------------------------------------------------
+def test_windowed_normaliser_follows_a_tenfold_change_of_scale():
+    """2 000 batches at scale 1, then 200 at scale 10: the normalised reward's std is ≈ 1
+    again (the all-time RunningMeanStd of the old code leaves it at 1.8, its mean 3.15)."""
+    from agents.dreamsac.exploration import WindowedMeanStd
+    from agents.explore.rnd import RunningMeanStd
+    g = torch.Generator().manual_seed(0)
+    win, allt = WindowedMeanStd(), RunningMeanStd(())
+    before, after = [], []
+    for i in range(2200):
+        r = (1.0 if i < 2000 else 10.0) * torch.rand(256, generator=g)
+        win.update(r)
+        allt.update(r)
+        if 1900 <= i < 2000:
+            before.append(r / win.std.float())
+        if i >= 2100:
+            after.append(r / win.std.float())
+    before, after = torch.cat(before), torch.cat(after)
+    assert float(after.std()) == pytest.approx(1.0, abs=0.1)
+    assert float(after.mean()) == pytest.approx(float(before.mean()), rel=0.1)
+    stale = 10.0 * torch.rand(25600, generator=g) / allt.std.float()
+    assert float(stale.mean()) > 3.0 and float(stale.std()) > 1.7   # the old normaliser
+
+
+def test_dreamsac_rnd_uses_the_windowed_normaliser_the_baseline_keeps_its_own():
+    from agents.dreamer.agent import DreamerV3RND
+    from agents.dreamsac.exploration import WindowedMeanStd
+    from agents.explore.rnd import RunningMeanStd
+    for exploration in ("symmetry", "rnd"):
+        s = tiny(exploration=exploration).streams[0]
+        rnd = s.rnd if exploration == "symmetry" else s
+        assert isinstance(rnd.rew_rms, WindowedMeanStd)
+    base = DreamerV3RND(OBS, ACT, {"preset": "tiny"}, seed=0)
+    assert type(base.streams[0].rew_rms) is RunningMeanStd
+
+
+def _replay_ctx(agent, data):
+    from agents.dreamer.rssm import detach_state
+    from agents.dreamer.streams import ReplayContext
+    with torch.no_grad():
+        post, _, _ = agent.wm.observe(data)
+    post = detach_state(post)
+    return ReplayContext(image=data["image"], action=data["action"], is_first=data["is_first"],
+                         post=post, feat=agent.wm.dynamics.feat(post),
+                         dynamics=agent.wm.dynamics)
+
+
+def test_intrinsic_reward_is_computed_on_real_transitions_and_learned_by_a_head():
+    """Algorithm 1 lines 6-8 (the default): r_int on the replayed real transitions, |ΔH|
+    between consecutive posteriors (none into an episode's first step), learned by a
+    latent head; imagination reads the head and never evaluates |ΔH| on its rollout."""
+    agent = tiny(exploration="symmetry_only")
+    assert agent.cfg["intr_source"] == "real"
+    stream = agent.streams[0]
+    b = batch(b=2, t=8)
+    b["is_first"][0, 4] = True                      # an episode boundary inside a chunk
+    data = preprocess(b, "cpu")
+    ctx = _replay_ctx(agent, data)
+    with torch.no_grad():
+        energy = agent.wm.dynamics.energy(ctx.post)
+    dh = (energy[:, 1:] - energy[:, :-1]).abs()
+    valid = ~data["is_first"][:, 1:]
+    m = stream.update(ctx)
+    want = (dh[valid] / stream.sym_rms.std.float()).mean()
+    assert float(m["intr_reward_real"]) == pytest.approx(float(want), rel=1e-4)
+    assert float(stream.sym_rms.mean) == pytest.approx(float(dh[valid].mean()), rel=1e-4)
+    for group in stream.opt.param_groups:
+        group["lr"] = 1e-2                          # a fast head for a short test
+    losses = [float(stream.update(ctx)["intr_head_loss"]) for _ in range(30)]
+    assert losses[-1] < 0.5 * losses[0]             # the head learns r_int
+
+    class NoEnergy:                                  # imagination must not call H on the rollout
+        def energy(self, state):
+            raise AssertionError("|ΔH| evaluated on an imagined rollout")
+        trajectory_energy = energy
+    feat = ctx.feat[:, :3].transpose(0, 1).requires_grad_(True)        # [H+1, N, F]
+    traj = type("T", (), {"feat": feat, "state": {}, "dynamics": NoEnergy()})
+    r = stream.reward(traj)
+    assert r.shape == (2, 2)
+    r.sum().backward()
+    assert feat.grad is not None and float(feat.grad.abs().sum()) > 0   # differentiable
+    # the named option keeps |ΔH| along the imagined rollout
+    old = tiny(exploration="symmetry_only", intr_source="imagined").streams[0]
+    with pytest.raises(AssertionError, match="imagined rollout"):
+        old.reward(traj)
+    with pytest.raises(ValueError, match="intr_source"):
+        tiny(intr_source="stored")
+
+
+def test_real_intrinsic_reward_mixes_rnd_and_dH_by_w_and_trains():
+    agent = tiny()
+    agent.begin_phase(PRETRAIN, env_id="OOD/AcrobotSwingup-Train-v0", total_steps=1000)
+    agent.env_steps = 50                              # w = 0.5 (T_anneal 100)
+    m = agent.train(batch(reward=False))
+    assert m["anneal_w"] == 0.5 and "rnd_pred_loss" in m and "intr_head_loss" in m
+    share = float(m["intr_rnd_share"])
+    assert 0.0 < share < 1.0
+    assert float(m["intr_rnd_term"]) / (float(m["intr_rnd_term"]) + float(m["intr_sym_term"])) \
+        == pytest.approx(share, rel=1e-5)
+
+
+def test_smoothness_penalty_does_not_push_the_policy_std_to_its_floor():
+    """The penalty alone, minimised on imagined-like trajectories: on the policy mean it
+    leaves σ where it is; on sampled actions (the old code) it drove σ to min_std."""
+    from agents.dreamer.streams import Imagined
+    agent = tiny(lambda_s=1.0)
+    actor = agent.behavior.actor
+    g = torch.Generator().manual_seed(0)
+    feat = torch.randn(16, 64, agent.wm.dynamics.feat_dim, generator=g)
+    opt = torch.optim.Adam(actor.parameters(), 1e-2)
+    std0 = float(actor(feat).std.mean().detach())
+    for _ in range(150):
+        dist = actor(feat)
+        traj = Imagined(state={}, feat=feat, action=dist.sample(g), dynamics=None)
+        loss = agent.actor_regularizer(traj)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    std1 = float(actor(feat).std.mean().detach())
+    floor = agent.cfg["actor_min_std"]
+    assert std1 == pytest.approx(std0, rel=0.05) and std1 > floor + 0.5 * (std0 - floor)
+    # at initialisation its gradient on the std head's output is exactly 0
+    raw = actor.net(feat)
+    raw.retain_grad()
+    mean, r = raw.chunk(2, -1)
+    std = (actor.max_std - actor.min_std) * torch.sigmoid(r + 2.0) + actor.min_std
+    from agents.dreamsac.behavior import TanhNormal
+    d = TanhNormal(mean, std)
+    d.sample(g)
+    smoothness_penalty(d.mode()[:-1], 1.0).backward()
+    assert float(raw.grad[..., agent.action_dim:].abs().max()) == 0.0
+
+
+def test_savi_predictor_is_a_transformer_over_slots():
+    """SAVi's predictor: a slot's prediction depends on the other slots (a per-slot MLP,
+    the old code, cannot), and it is permutation-equivariant."""
+    dyn = tiny().wm.dynamics
+    g = torch.Generator().manual_seed(0)
+    slots = torch.randn(2, dyn.n, dyn.slot_dim, generator=g)
+    out = dyn.predictor(slots)
+    moved = slots.clone()
+    moved[:, 1] += 1.0
+    assert float((dyn.predictor(moved)[:, 0] - out[:, 0]).abs().max()) > 1e-3
+    perm = torch.tensor([2, 0, 1])
+    assert torch.allclose(dyn.predictor(slots[:, perm]), out[:, perm], atol=1e-5)
+    # frozen with q_phi (Opt A / B): the predictor's parameters are posterior parameters
+    post = {id(p) for p in dyn.posterior_parameters()}
+    assert all(id(p) in post for p in dyn.predictor.parameters())

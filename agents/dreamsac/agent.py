@@ -23,8 +23,11 @@ Phases (the backbone's freezing, over these parameter groups):
 - ``scratch`` / ``evaluate`` — as the backbone's.
 
 Action smoothness (Eq. 6 of the main paper is not available; the form used):
-L_actor += λ_s · (1 / ((H−1)·N)) Σ_{t=1}^{H−1} Σ_n ‖a_t^n − a_{t−1}^n‖², over the imagined
-actions a_0 … a_{H−1} that drive the H imagined transitions, λ_s = 0.01.
+L_actor += λ_s · (1 / ((H−1)·N)) Σ_{t=1}^{H−1} Σ_n ‖μ̄_t^n − μ̄_{t−1}^n‖², μ̄_t = tanh(μ_θ(s_t))
+the policy's mean action at the imagined states s_0 … s_{H−1} (detached) whose actions drive
+the H imagined transitions, λ_s = 0.01. On the *sampled* actions the penalty would also
+penalise the policy's noise (E‖a_t − a_{t−1}‖² grows with σ²) and drive σ to its floor;
+on the mean it regularises the policy's mapping only.
 """
 from __future__ import annotations
 
@@ -41,14 +44,15 @@ from ood_suite.evaluator.agent import EXPLORE, PRETRAIN
 
 from .behavior import DreamSACBehavior
 from .config import EXPLORATION, resolve_config
-from .exploration import AnnealedSymmetry, anneal_weight, scaled_t_anneal
+from .exploration import AnnealedSymmetry, WindowedMeanStd, anneal_weight, scaled_t_anneal
 from .world_model import SlotDecoder, SlotHamiltonianDynamics, ViewpointLoss, make_trunk
 
 __all__ = ["DreamSAC", "smoothness_penalty"]
 
 
 def smoothness_penalty(actions: torch.Tensor, lambda_s: float) -> torch.Tensor:
-    """λ_s · mean over t ≥ 1 and rows of ‖a_t − a_{t−1}‖², ``actions: [T, N, A]``."""
+    """λ_s · mean over t ≥ 1 and rows of ‖a_t − a_{t−1}‖², ``actions: [T, N, A]`` (the
+    agent passes the policy's mean actions)."""
     if actions.shape[0] < 2:
         return actions.new_zeros(())
     diff = actions[1:] - actions[:-1]
@@ -60,8 +64,10 @@ class DreamSAC(DreamerAgent):
     # part of every stored result's key: bump when results would change. 2: imagination
     # differentiable through the integrator (the actor's gradient), Opt B freezes h_t's
     # GRU, no prior at a mid-episode chunk start. 3: the backbone's imagined continue is
-    # the head's mode (DreamerV3 version 2).
-    version = "3"
+    # the head's mode (DreamerV3 version 2). 4 (issue 15): r_int on real transitions via a
+    # reward head, windowed Eq. 16 normaliser, smoothness on the policy mean, SAVi's
+    # transformer predictor, L_dyn reaches the encoder (DreamerV3's gradient path).
+    version = "4"
 
     behavior_class = DreamSACBehavior
     resolve_config = staticmethod(resolve_config)
@@ -87,9 +93,15 @@ class DreamSAC(DreamerAgent):
 
     def build_stream(self, name: str) -> RewardStream:
         if name == "intr":
-            rnd = None if self.cfg["exploration"] == "symmetry_only" else super().build_stream("rnd")
-            return AnnealedSymmetry(rnd)
-        return super().build_stream(name)
+            rnd = None if self.cfg["exploration"] == "symmetry_only" else self.build_stream("rnd")
+            return AnnealedSymmetry(rnd, self.cfg["intr_source"], self.wm.dynamics.feat_dim,
+                                    self.cfg)
+        stream = super().build_stream(name)
+        if name == "rnd":
+            # Eq. 16 with a std that follows the reward's current scale (the backbone's
+            # DreamerV3+RND keeps its all-time RunningMeanStd)
+            stream.rew_rms = WindowedMeanStd().to(stream.rew_rms.mean.device)
+        return stream
 
     # -- phases and annealing ------------------------------------------------------------
     def begin_phase(self, phase: str, **info: Any) -> None:
@@ -121,7 +133,9 @@ class DreamSAC(DreamerAgent):
         lam = float(self.cfg["lambda_s"])
         if lam == 0.0:
             return None
-        return smoothness_penalty(traj.action[:-1], lam)
+        # the policy's mean at the states that choose a_0 … a_{H−1} (see the docstring)
+        mean = self.behavior.actor(traj.feat[:-1].detach()).mode()
+        return smoothness_penalty(mean, lam)
 
     # -- checkpoints -----------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

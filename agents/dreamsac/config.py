@@ -14,7 +14,9 @@ Presets (size and batch; ``smoke`` → tiny, ``cpu`` → small, ``paper`` → pa
 Ablation switches (``--set``): ``tau``, ``lambda_s``, ``train_integrator`` /
 ``imag_integrator`` (Table 10), ``exploration`` (Table 8: ``symmetry`` = RND annealed into
 |ΔH| (the paper's), ``symmetry_only``, ``rnd``, ``icm``, ``p2e``, ``none``), ``t_anneal``
-(None: Table 6's value for the task scaled by pretrain_steps / 2·10⁶), ``vr_scale`` (γ).
+(None: Table 6's value for the task scaled by pretrain_steps / 2·10⁶), ``vr_scale`` (γ),
+``intr_source`` (``real``: r_int of Eq. 17 on real transitions, learned by a reward head —
+Algorithm 1; ``imagined``: |ΔH| along the imagined rollout).
 """
 from __future__ import annotations
 
@@ -43,6 +45,7 @@ DEFAULTS.update({
     "vr_scale": 1.0, "tau": 0.07, "vr_frames": None,   # None: batch_size frames
     # --- exploration (§6.4)
     "exploration": "symmetry", "t_anneal": None, "t_anneal_reference": 2_000_000,
+    "intr_source": "real",        # Algorithm 1 l. 6–8; "imagined": |ΔH| along the rollout
     # --- behaviour (§7.2.4, Eq. 6)
     "ac_units": 256, "ac_layers": 4, "lambda_s": 0.01,
 })
@@ -75,6 +78,10 @@ def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None =
     if out["exploration"] not in EXPLORATION:
         raise ValueError(f"unknown exploration {out['exploration']!r}; "
                          f"expected one of {sorted(EXPLORATION)}")
+    from .exploration import INTR_SOURCES
+    if out["intr_source"] not in INTR_SOURCES:
+        raise ValueError(f"unknown intr_source {out['intr_source']!r}; "
+                         f"expected one of {list(INTR_SOURCES)}")
     if out["slot_dim"] % 2:
         raise ValueError("slot_dim must be even (q and p halves)")
     return out

@@ -13,6 +13,10 @@
   softmax runs over slots (slots compete for locations), a weighted mean over locations,
   a GRU update and a residual MLP. Equivariant to permutations of its slots: no slot index
   enters the computation.
+- :class:`SlotPredictor` — SAVi's predictor (Kipf et al. 2022): one transformer encoder
+  block over the slots (multi-head self-attention, 4 heads, then an MLP; residual with
+  LayerNorm after each, as SAVi's), so a slot's prediction for the next frame can depend
+  on the other slots (interactions), and stays permutation-equivariant.
 """
 from __future__ import annotations
 
@@ -22,7 +26,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-__all__ = ["BasicBlock", "ResNetTrunk", "sinusoidal_2d", "SlotAttention"]
+__all__ = ["SlotPredictor", "BasicBlock", "ResNetTrunk", "sinusoidal_2d", "SlotAttention"]
 
 
 def _gn(ch: int) -> nn.GroupNorm:
@@ -132,3 +136,22 @@ class SlotAttention(nn.Module):
             slots = self.gru(updates.reshape(-1, s), prev.reshape(-1, s)).view(b, n, s)
             slots = slots + self.mlp(self.norm_mlp(slots))
         return slots, attn
+
+
+class SlotPredictor(nn.Module):
+    """SAVi's predictor: a post-LayerNorm transformer encoder block over slots ``[B, N, S]``,
+    y = LN(x + MHSA(x)), out = LN(y + MLP(y))."""
+
+    def __init__(self, slot_dim: int, heads: int = 4, hidden: int = 256):
+        super().__init__()
+        if slot_dim % heads:
+            raise ValueError(f"slot_dim {slot_dim} is not divisible by {heads} heads")
+        self.attn = nn.MultiheadAttention(slot_dim, heads, batch_first=True)
+        self.norm_attn = nn.LayerNorm(slot_dim)
+        self.mlp = nn.Sequential(nn.Linear(slot_dim, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, slot_dim))
+        self.norm_mlp = nn.LayerNorm(slot_dim)
+
+    def forward(self, slots: torch.Tensor) -> torch.Tensor:
+        y = self.norm_attn(slots + self.attn(slots, slots, slots, need_weights=False)[0])
+        return self.norm_mlp(y + self.mlp(y))

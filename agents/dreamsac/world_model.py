@@ -13,8 +13,8 @@ streams run on it unchanged. State (a dict, like the RSSM's):
 - ``slots`` ``[..., N, S]`` — the slot-attention output, carried to initialise the next
   frame's slots (SAVi's temporal prediction; imagination carries them unchanged).
 
-Posterior: h_t → SAVi predictor (residual MLP on the previous slots plus a projection of
-h_t) → Slot Attention (3 rounds) on the trunk's features of x_t → per-slot MLP on
+Posterior: h_t → SAVi predictor (a transformer block over the previous slots, plus a
+projection of h_t) → Slot Attention (3 rounds) on the trunk's features of x_t → per-slot MLP on
 [slot, h_t] → mean and std (softplus + min_std) of Z_t.
 
 Prior: p_phi(Z_t | Z_{t-1}, a_{t-1}) = N(Φ(Z_{t-1}, a_{t-1}), σ(Φ)) with Φ one step of the
@@ -23,9 +23,11 @@ imagination and open-loop prediction, ``imag_integrator``) and σ a per-coordina
 the predicted mean. At an episode's first step the prior is N(0, I); at the first step
 of a replayed chunk that starts mid-episode (no previous Z is known) it is the detached
 posterior, so the KL terms are 0 there.
-In ``observe`` the prior of every step is computed from the *detached* posterior sample
-of the previous step, in one batched integrator call over B × T: L_dyn = KL[sg(q) || p]
-trains H_phi, g_phi and σ only; L_rep = KL[q || sg(p)] trains the encoder only (Eq. 19).
+In ``observe`` the prior of every step is computed from the posterior sample of the
+previous step, in one batched integrator call over B × T. DreamerV3's gradient path
+(Eq. 19): L_dyn = KL[sg(q_t) || p(· | Z_{t−1}, a_{t−1})] trains H_phi, g_phi and σ *and*,
+through Z_{t−1}, the encoder (it asks the previous latent to be predictive);
+L_rep = KL[q || sg(p)] trains the encoder only.
 """
 from __future__ import annotations
 
@@ -37,7 +39,7 @@ import torch.nn.functional as F
 
 from .augment import ViewAugment
 from .contrastive import info_nce
-from .encoder import ResNetTrunk, SlotAttention
+from .encoder import ResNetTrunk, SlotAttention, SlotPredictor
 from . import integrators as _int
 from .hamiltonian import HamiltonianDynamics
 
@@ -81,7 +83,7 @@ class SlotHamiltonianDynamics(nn.Module):
         self.initial_deter = nn.Parameter(torch.zeros(Dh))
         # --- posterior path (frozen with the encoder)
         self.slot_init = nn.Parameter(torch.randn(self.n, S) * 0.1)
-        self.predictor = nn.Sequential(nn.LayerNorm(S), nn.Linear(S, S), nn.ELU(), nn.Linear(S, S))
+        self.predictor = SlotPredictor(S, 4, cfg["slot_mlp"])
         self.pred_h = nn.Linear(Dh, S)
         self.slot_attn = SlotAttention(loc_dim, S, cfg["slot_iters"], cfg["slot_mlp"])
         # posterior MLP on [slot, h_t]; its first layer is split so h_t's part is one
@@ -161,7 +163,7 @@ class SlotHamiltonianDynamics(nn.Module):
 
     def _posterior(self, state: State, deter: torch.Tensor, kv, sample: bool) -> State:
         prev = state["slots"]
-        init = prev + self.predictor(prev) + self.pred_h(deter).unsqueeze(-2)
+        init = self.predictor(prev) + self.pred_h(deter).unsqueeze(-2)
         slots, _ = self.slot_attn(None, init, kv)
         x = self.post_slot(slots) + self.post_h(deter).unsqueeze(-2)
         mean, raw = self.post_net(x).chunk(2, -1)
@@ -210,8 +212,9 @@ class SlotHamiltonianDynamics(nn.Module):
             state = self._posterior(state, deter, (ks[i], vs[i]), sample=True)
             posts.append(state)
         post = {k: torch.stack([s[k] for s in posts], 1) for k in posts[0]}
-        # prior of every step from the detached previous posterior sample, batched over B×T
-        prev_z = torch.cat([z0.unsqueeze(1), post["z"][:, :-1]], 1).detach()
+        # prior of every step from the previous posterior sample, batched over B×T; not
+        # detached: L_dyn reaches the encoder through Z_{t−1}, as in DreamerV3
+        prev_z = torch.cat([z0.unsqueeze(1), post["z"][:, :-1]], 1)
         mean, std = self.prior_from(prev_z, prev_action)
         first = is_first.to(torch.bool).view(b, t, 1, 1)
         mean = torch.where(first, torch.zeros_like(mean), mean)
