@@ -146,3 +146,39 @@ def capped_normalised_note(resolved: Sequence[ResolvedCell]) -> str | None:
     return (f"DMC returns are {dmc_scale(resolved)}; normalisation still divides by "
             f"{DMC_MAX}, so normalised DMC scores top out at "
             + " / ".join(f"{m / DMC_MAX:g}" for m, _, _ in caps) + ", not 1.")
+
+
+#: the seed's Train camera (supplementary: azimuth 0°, elevation 15°), a named env setting
+PAPER_CAMERA = "paper"
+
+
+def camera_note(resolved: Sequence[ResolvedCell]) -> str:
+    """Which camera the table's jobs rendered with, from their ``env_kwargs`` /
+    ``target_env_kwargs`` (``camera``): by default each task's own camera (the suite's),
+    not the seed's fixed Train camera (``camera="paper"``)."""
+    used = set()
+    for rc in resolved:
+        for j in rc.jobs:
+            for key in ("env_kwargs", "target_env_kwargs"):
+                cam = (j.config.get(key) or {}).get("camera")
+                if cam is not None:
+                    used.add(str(cam))
+    if not used:
+        return ("Camera: each task's own (the suite's default), not the seed's Train camera "
+                f"(azimuth 0°, elevation 15°; `camera=\"{PAPER_CAMERA}\"`).")
+    names = ", ".join(f"`camera=\"{c}\"`" for c in sorted(used))
+    what = (" (the seed's Train camera: azimuth 0°, elevation 15°)"
+            if used == {PAPER_CAMERA} else "")
+    return f"Camera: {names}{what}."
+
+
+#: the seed's ambiguity about the adaptation protocol, stated once in each table's header
+#: that shows both readings (Tables 2 and 8)
+PROTOCOL_AMBIGUITY = (
+    "Protocol — the seed is ambiguous, so both readings are shown, each labelled: "
+    "**zero-shot** (`zeroshot-a`: pretrain on Train, Opt A on Train, evaluate on the target; "
+    "§8.1–8.2's \"strict\" OOD protocols, the target never seen) and **Opt B** (`fewshot-b`: "
+    "pretrain on Train, then on the target freeze q_φ, fine-tune H_φ at 1e-5 and train π; "
+    "Algorithm 1 lines 19–21, and §9's t-SNE of models \"fine-tuned on downstream\" OOD "
+    "tasks). The paper does not say which one its numbers use: a paper value is shown "
+    "beside both.")

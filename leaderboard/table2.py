@@ -1,9 +1,10 @@
 """Table 2 (main paper): every OOD env of the catalog x {DreamerV3+RND, DreamSAC, oracle}.
 
-Rows come from the catalog (every variant but ``Train`` / ``DistTrain``), columns are the
-three agents. DreamerV3+RND and DreamSAC run the zero-shot protocol (§8.1: "strict OOD
-protocols ... never seen the target configuration"), the oracle is DreamerV3 trained
-from scratch on the target (§8.1). The main paper's Table 2 is not available; the supplementary
+Rows come from the catalog (every variant but ``Train`` / ``DistTrain``). DreamerV3+RND and
+DreamSAC each have two columns, one per reading of the seed's ambiguous protocol: zero-shot
+(``zeroshot-a``; §8.1: "strict OOD protocols ... never seen the target configuration") and
+Opt B (``fewshot-b``; Algorithm 1 lines 19–21); the oracle is DreamerV3 trained from
+scratch on the target (§8.1). The main paper's Table 2 is not available; the supplementary
 quotes two of its numbers (§8.1: oracle ≈ 954 and DreamSAC ≈ 321 on Reacher Unseen View).
 
 Across tasks (same grid): IQM with stratified-bootstrap CIs, performance profiles and
@@ -16,16 +17,22 @@ import numpy as np
 
 from leaderboard import render as R
 from leaderboard import stats as S
-from leaderboard.common import (Context, capped_normalised_note, cell_text, describe_cells,
-                               dmc_scale, paper_lookup, read_all)
+from leaderboard.common import (PROTOCOL_AMBIGUITY, Context, camera_note,
+                               capped_normalised_note, cell_text, describe_cells, dmc_scale,
+                               paper_lookup, read_all)
 from leaderboard.grid import Cell
 
 NAME = "table2"
 TITLE = "Table 2 — OOD envs × {DreamerV3+RND, DreamSAC, oracle}"
-ZERO_SHOT = "zeroshot-a"
-COLUMNS = (("DreamerV3+RND", "dreamerv3-rnd", ZERO_SHOT),
-           ("DreamSAC", "dreamsac", ZERO_SHOT),
+ZERO_SHOT, OPT_B = "zeroshot-a", "fewshot-b"
+COLUMNS = (("DreamerV3+RND zero-shot", "dreamerv3-rnd", ZERO_SHOT),
+           ("DreamerV3+RND Opt B", "dreamerv3-rnd", OPT_B),
+           ("DreamSAC zero-shot", "dreamsac", ZERO_SHOT),
+           ("DreamSAC Opt B", "dreamsac", OPT_B),
            ("Oracle", "oracle", "oracle"))
+#: column → the paper's column (paper_values.json): both readings of an agent share it
+PAPER_COL = {"DreamerV3+RND zero-shot": "DreamerV3+RND", "DreamerV3+RND Opt B": "DreamerV3+RND",
+             "DreamSAC zero-shot": "DreamSAC", "DreamSAC Opt B": "DreamSAC", "Oracle": "Oracle"}
 
 
 def ood_envs(tasks: list[str] | None = None) -> list[str]:
@@ -126,14 +133,15 @@ def render(ctx: Context, resolved) -> R.TableOutput:
         r = [env + (" — success rate" if fetch else "")]
         for col, _, _ in COLUMNS:
             r.append(cell_text(results[(env, col)], ctx, 2 if fetch else 1))
-            r.append(R.fmt_paper(paper_lookup(NAME, row=env, col=col)).replace(
+            r.append(R.fmt_paper(paper_lookup(NAME, row=env, col=PAPER_COL[col])).replace(
                 R.NOT_IN_SEED, "not in paper"))
         rows.append(r)
     scope = (f"Rows restricted to the task(s) {', '.join(ctx.tasks)} of the catalog "
              f"({len(envs)} of {len(ood_envs())} OOD envs)." if ctx.tasks else
              f"All {len(envs)} OOD envs of the catalog.")
     extra = [f"Cells: DMC return ({dmc_scale(resolved)}), Fetch success rate (0–1). {scope} "
-             f"Agents: " + "; ".join(describe_cells(resolved, ctx.extra)) + "."]
+             f"Agents: " + "; ".join(describe_cells(resolved, ctx.extra)) + ".",
+             PROTOCOL_AMBIGUITY, camera_note(resolved)]
     md = (R.header(TITLE, ctx.budget, ctx.seeds, extra, ctx.extra) + "\n"
           + R.markdown_table(headers, rows))
     agg, figs, summary = across_tasks(ctx, results, envs, resolved)

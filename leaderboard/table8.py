@@ -10,31 +10,41 @@ have no paper value.
 Paper inconsistency: §9.2's text introduces the comparison on GymFetch Heavy Block, its
 Table 8 and the sentence after it say Walker-walk Unseen Gravity (1× → 1.5×). We run the
 table's env.
+
+Every configuration runs under both readings of the seed's adaptation protocol, each
+labelled: zero-shot (``zeroshot-a``) and Opt B (``fewshot-b``, Algorithm 1 lines 19–21).
 """
 from __future__ import annotations
 
 from leaderboard import sweep
-from leaderboard.common import Context, paper_lookup
+from leaderboard.common import PROTOCOL_AMBIGUITY, Context, camera_note, paper_lookup
 
 NAME = "table8"
 TITLE = "Table 8 — exploration bonus on the Hamiltonian backbone (WalkerWalk-UnseenGravity)"
 ENV = "OOD/WalkerWalk-UnseenGravity-v0"
 BONUS_KEY = "exploration"
-ROWS = (
-    sweep.Row("ICM", "dreamsac", ((BONUS_KEY, "icm"),), "zeroshot-a"),
-    sweep.Row("Plan2Explore", "dreamsac", ((BONUS_KEY, "p2e"),), "zeroshot-a"),
-    sweep.Row("Symmetry (DreamSAC)", "dreamsac", (), "zeroshot-a", "DreamSAC's default bonus"),
-    sweep.Row("context: DreamerV3+ICM, plain backbone", "dreamerv3-icm", (), "zeroshot-a",
-              "not the paper's setting (no Hamiltonian prior)"),
-    sweep.Row("context: DreamerV3+Plan2Explore, plain backbone", "dreamerv3-p2e", (),
-              "zeroshot-a", "not the paper's setting (no Hamiltonian prior)"),
+PROTOCOLS = (("zero-shot", "zeroshot-a"), ("Opt B", "fewshot-b"))
+#: (paper row, agent, overrides, note); the paper's Table 8 has no context rows
+_CONFIGS = (
+    ("ICM", "dreamsac", ((BONUS_KEY, "icm"),), ""),
+    ("Plan2Explore", "dreamsac", ((BONUS_KEY, "p2e"),), ""),
+    ("Symmetry (DreamSAC)", "dreamsac", (), "DreamSAC's default bonus"),
+    ("context: DreamerV3+ICM, plain backbone", "dreamerv3-icm", (),
+     "not the paper's setting (no Hamiltonian prior)"),
+    ("context: DreamerV3+Plan2Explore, plain backbone", "dreamerv3-p2e", (),
+     "not the paper's setting (no Hamiltonian prior)"),
 )
+ROWS = tuple(sweep.Row(f"{base} · {plabel}", agent, ov, proto, note)
+             for base, agent, ov, note in _CONFIGS for plabel, proto in PROTOCOLS)
+#: row label → the paper's row (both protocol readings share the paper's value)
+PAPER_ROW = {f"{base} · {plabel}": base for base, *_ in _CONFIGS for plabel, _ in PROTOCOLS}
 COLUMNS = (sweep.EnvColumn("WalkerWalk-UnseenGravity", ENV, "paper: Table 8 (§9.2)", None),)
 NOTES = ("Paper inconsistency, shown not hidden: §9.2's text announces the comparison on "
          "GymFetch Heavy Block; Table 8's caption and the text after it say DMC Walker-walk "
          "Unseen Gravity. We run the caption's env.",
          "The two 'context' rows are the DreamerV3 backbone's own ICM / Plan2Explore agents, "
-         "without the Hamiltonian prior: they are not what the paper's Table 8 measures.")
+         "without the Hamiltonian prior: they are not what the paper's Table 8 measures.",
+         PROTOCOL_AMBIGUITY)
 
 
 def cells(ctx: Context):
@@ -43,4 +53,5 @@ def cells(ctx: Context):
 
 def render(ctx: Context, resolved):
     return sweep.render(ctx, resolved, name=NAME, title=TITLE, rows=ROWS, columns=COLUMNS,
-                        notes=NOTES, paper_of=lambda row, col: paper_lookup(NAME, row=row))
+                        notes=NOTES + (camera_note(resolved),),
+                        paper_of=lambda row, col: paper_lookup(NAME, row=PAPER_ROW[row]))

@@ -102,8 +102,10 @@ def _done(store, job, ret, success=None):
                                           "episodes": 2}, "phases": []})
 
 
-#: the fixture's DMC return per agent: OFFSET + 100 + 100 * seed (dreamsac 300 / 400, ...)
+#: the fixture's DMC return per agent: OFFSET + 100 + 100 * seed (dreamsac 300 / 400, ...),
+#: plus PROTO_OFFSET under a protocol that has one (Opt B: dreamsac 320 / 420)
 OFFSET = {"dreamsac": 200.0, "oracle": 500.0}
+PROTO_OFFSET = {"fewshot-b": 20.0}
 
 
 def _fetch_success(agent, seed):
@@ -141,7 +143,8 @@ def fixture(tmp_path_factory):
                     continue
                 fetch = "Fetch" in job.spec.env_id
                 agent, seed = job.spec.agent, job.spec.seed
-                _done(store, job, OFFSET.get(agent, 0.0) + 100.0 + 100.0 * seed,
+                _done(store, job, OFFSET.get(agent, 0.0) + PROTO_OFFSET.get(job.spec.protocol, 0.0)
+                      + 100.0 + 100.0 * seed,
                       _fetch_success(agent, seed) if fetch else None)
     # measurement rows (Tables 10 and 11), through the measurement store's API
     for m in table10.measurements(ctx, resolved["table10"]):
@@ -203,10 +206,11 @@ def test_every_table_renders_from_the_fixture_store(rendered):
     t2 = outs["table2"].markdown
     row = next(l for l in t2.splitlines() if l.startswith("| OOD/ReacherHard-UnseenView-v0"))
     # ours: mean of the two seeds, with a CI, per agent
-    assert [c.split(" [")[0] for c in row.split(" | ")[1::2]] == ["150.0", "350.0", "650.0"]
+    assert [c.split(" [")[0] for c in row.split(" | ")[1::2]] == ["150.0", "170.0", "350.0",
+                                                                  "370.0", "650.0"]
     assert "≈ 954 (§8.1" in row and "≈ 321 (§8.1" in row   # the paper's, in paper columns
     fetch = next(l for l in t2.splitlines() if l.startswith("| OOD/FetchReach-UnseenGoal-v0"))
-    assert fetch.count("0.50 [") == 2 and "0.95 [" in fetch and "success rate" in fetch
+    assert fetch.count("0.50 [") == 4 and "0.95 [" in fetch and "success rate" in fetch
     # rows come from the catalog
     from leaderboard.table2 import ood_envs
     assert len([l for l in t2.splitlines() if l.startswith("| OOD/")]) == len(
@@ -251,14 +255,56 @@ def test_table2_aggregates_a_known_iqm_and_a_separated_probability(rendered):
     assert s["iqm"]["Oracle"]["mean"] == pytest.approx(0.8375)
     assert f"| Oracle | {s['iqm']['Oracle']['mean']:.3f} [" in out.markdown
     # every oracle run beats every run of the others on every env: P = 1, interval [1, 1]
-    for other in ("DreamSAC", "DreamerV3+RND"):
+    for other in ("DreamSAC zero-shot", "DreamSAC Opt B", "DreamerV3+RND zero-shot",
+                  "DreamerV3+RND Opt B"):
         assert s["poi"][f"Oracle,{other}"]["mean"] == 1.0
         assert s["poi"][f"{other},Oracle"]["mean"] == 0.0
-    assert "| Oracle > DreamSAC | 1.000 [1.000, 1.000] (n=2) |" in out.markdown
-    assert "| DreamSAC > Oracle | 0.000 [0.000, 0.000] (n=2) |" in out.markdown
+    assert "| Oracle > DreamSAC zero-shot | 1.000 [1.000, 1.000] (n=2) |" in out.markdown
+    assert "| DreamSAC Opt B > Oracle | 0.000 [0.000, 0.000] (n=2) |" in out.markdown
     # DreamSAC vs DreamerV3+RND: 1 on the 3 DMC envs (300 / 400 vs 100 / 200), 1/2 on the
     # 4 Fetch envs (both 0.25 / 0.75: one win, one loss, two ties)
-    assert s["poi"]["DreamSAC,DreamerV3+RND"]["mean"] == pytest.approx(5 / 7)
+    assert s["poi"]["DreamSAC zero-shot,DreamerV3+RND zero-shot"]["mean"] == pytest.approx(5 / 7)
+
+
+def test_tables_2_and_8_show_both_protocol_readings_each_labelled(rendered):
+    """Issue 15: zero-shot (zeroshot-a) and Opt B (fewshot-b) for DreamSAC and the
+    exploration baselines, side by side, the seed's ambiguity stated once per header, and
+    the camera each table used."""
+    from leaderboard.common import PROTOCOL_AMBIGUITY
+    t2 = rendered["table2"][0].markdown
+    head = next(l for l in t2.splitlines() if l.startswith("| env (from the catalog)"))
+    for col in ("DreamerV3+RND zero-shot", "DreamerV3+RND Opt B", "DreamSAC zero-shot",
+                "DreamSAC Opt B"):
+        assert f"| {col} (ours) | {col} (paper) |" in head + " |"
+    assert t2.count(PROTOCOL_AMBIGUITY) == 1 and t2.count("the seed is ambiguous") == 1
+    assert "`dreamsac` (fewshot-b; defaults)" in t2 and "`dreamerv3-rnd` (fewshot-b; defaults)" in t2
+    # the paper's ~321 for DreamSAC sits beside both readings (its protocol is not stated)
+    row = next(l for l in t2.splitlines() if l.startswith("| OOD/ReacherHard-UnseenView-v0"))
+    assert row.count("≈ 321 (§8.1") == 2
+    assert t2.count("Camera: each task's own (the suite's default)") == 1
+    t8 = rendered["table8"][0].markdown
+    assert t8.count(PROTOCOL_AMBIGUITY) == 1
+    for base in ("ICM", "Plan2Explore", "Symmetry (DreamSAC)",
+                 "context: DreamerV3+ICM, plain backbone",
+                 "context: DreamerV3+Plan2Explore, plain backbone"):
+        for proto in ("zero-shot", "Opt B"):
+            assert sum(l.startswith(f"| {base} · {proto}") for l in t8.splitlines()) == 1
+    sym_b = next(l for l in t8.splitlines() if l.startswith("| Symmetry (DreamSAC) · Opt B"))
+    assert "| 370.0 [" in sym_b and "499.91" in sym_b          # ours (fixture) and the paper's
+    sym_a = next(l for l in t8.splitlines() if l.startswith("| Symmetry (DreamSAC) · zero-shot"))
+    assert "| 350.0 [" in sym_a
+    assert t8.count("Camera: each task's own (the suite's default)") == 1
+
+
+def test_camera_note_names_the_camera_of_the_jobs():
+    from types import SimpleNamespace as NS
+    from leaderboard.common import camera_note
+    job = lambda **cfg: NS(config=cfg)                          # noqa: E731
+    assert "each task's own" in camera_note([NS(jobs=[job()])])
+    paper = camera_note([NS(jobs=[job(env_kwargs={"camera": "paper", "image_size": 64})])])
+    assert paper == ("Camera: `camera=\"paper\"` (the seed's Train camera: azimuth 0°, "
+                     "elevation 15°).")
+    assert "`camera=\"side\"`" in camera_note([NS(jobs=[job(target_env_kwargs={"camera": "side"})])])
 
 
 def test_table9_grid_line_names_each_configuration_once(rendered):
@@ -274,7 +320,7 @@ def test_missing_results_show_as_missing_never_zero(fixture, rendered):
     out = rendered["table2"][0]
     row = next(l for l in out.markdown.splitlines()
                if l.startswith("| OOD/ReacherHard-UnseenGoal-v0"))
-    oracle_ours = row.split(" | ")[5]
+    oracle_ours = row.split(" | ")[9]
     assert oracle_ours.startswith("— missing") and "not run yet" in oracle_ours
     assert not re.search(r"(^|\s)0(\.0+)?(\s|$)", oracle_ours)
     # the env with a missing oracle is left out of the aggregates, and said to be
