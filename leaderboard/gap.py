@@ -23,8 +23,9 @@ import numpy as np
 
 from leaderboard import render as R
 from leaderboard import stats as S
-from leaderboard.common import (Context, cell_text, describe_cells, dmc_scale, missing_reason,
-                                read_all, short_env)
+from leaderboard.common import (PROTOCOL_AMBIGUITY, Context, camera_note, cell_text,
+                                describe_cells, dmc_scale, missing_reason, read_all,
+                                short_env)
 from leaderboard.grid import Cell
 
 NAME = "gap"
@@ -146,10 +147,7 @@ def render(ctx: Context, resolved) -> R.TableOutput:
              f"{', '.join(tasks_of(ctx))}. Random and the oracle run the first seed only "
              f"(the oracle trains one model per target). Agents: "
              + "; ".join(describe_cells(resolved, ctx.extra)) + ".",
-             "Protocols: the supplementary names both a strict zero-shot protocol "
-             "(§8.1–8.2) and Opt B on the target (Algorithm 1, lines 19–21) without saying "
-             "which one its tables use; both are shown, labelled. Camera: each task's own "
-             "(BENCHMARK.md)."]
+             PROTOCOL_AMBIGUITY, camera_note(resolved)]
     md = (R.header(TITLE, ctx.budget, ctx.seeds, extra, ctx.extra) + "\n"
           + "#### Score\n\n" + R.markdown_table(headers, absolute)
           + "\n\n#### Retention: score on the shifted env / score on the task's Train env "
