@@ -172,13 +172,18 @@ def camera_note(resolved: Sequence[ResolvedCell]) -> str:
     return f"Camera: {names}{what}."
 
 
-#: the seed's ambiguity about the adaptation protocol, stated once in each table's header
-#: that shows both readings (Tables 2 and 8)
-PROTOCOL_AMBIGUITY = (
-    "Protocol — the seed is ambiguous, so both readings are shown, each labelled: "
-    "**zero-shot** (`zeroshot-a`: pretrain on Train, Opt A on Train, evaluate on the target; "
-    "§8.1–8.2's \"strict\" OOD protocols, the target never seen) and **Opt B** (`fewshot-b`: "
-    "pretrain on Train, then on the target freeze q_φ, fine-tune H_φ at 1e-5 and train π; "
-    "Algorithm 1 lines 19–21, and §9's t-SNE of models \"fine-tuned on downstream\" OOD "
-    "tasks). The paper does not say which one its numbers use: a paper value is shown "
-    "beside both.")
+def protocol_ambiguity(with_paper: bool = True) -> str:
+    """The seed's ambiguity about the adaptation protocol, stated once in the header of each
+    table that shows both readings (Tables 2 and 8, and the gap table without paper
+    values)."""
+    return ("Protocol — the seed is ambiguous, so both readings are shown, each labelled: "
+            "**zero-shot** (`zeroshot-a`: pretrain on Train, Opt A on Train, evaluate on "
+            "the target; §8.1–8.2's \"strict\" OOD protocols, the target never seen) and "
+            "**Opt B** (`fewshot-b`: pretrain on Train, then on the target freeze q_φ, "
+            "fine-tune H_φ at 1e-5 and train π; Algorithm 1 lines 19–21, and §9's t-SNE of "
+            "models \"fine-tuned on downstream\" OOD tasks). The paper does not say which "
+            "one its numbers use" + (": a paper value is shown beside both." if with_paper
+                                     else "."))
+
+
+PROTOCOL_AMBIGUITY = protocol_ambiguity()

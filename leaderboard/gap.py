@@ -23,9 +23,9 @@ import numpy as np
 
 from leaderboard import render as R
 from leaderboard import stats as S
-from leaderboard.common import (PROTOCOL_AMBIGUITY, Context, camera_note, cell_text,
+from leaderboard.common import (Context, camera_note, cell_text,
                                 describe_cells, dmc_scale, missing_reason, read_all,
-                                short_env)
+                                protocol_ambiguity, short_env)
 from leaderboard.grid import Cell
 
 NAME = "gap"
@@ -147,7 +147,7 @@ def render(ctx: Context, resolved) -> R.TableOutput:
              f"{', '.join(tasks_of(ctx))}. Random and the oracle run the first seed only "
              f"(the oracle trains one model per target). Agents: "
              + "; ".join(describe_cells(resolved, ctx.extra)) + ".",
-             PROTOCOL_AMBIGUITY, camera_note(resolved)]
+             protocol_ambiguity(with_paper=False), camera_note(resolved)]
     md = (R.header(TITLE, ctx.budget, ctx.seeds, extra, ctx.extra) + "\n"
           + "#### Score\n\n" + R.markdown_table(headers, absolute)
           + "\n\n#### Retention: score on the shifted env / score on the task's Train env "
