@@ -107,6 +107,15 @@ class Agent(abc.ABC):
         """
         return {}
 
+    @classmethod
+    def prepare_config(cls, config: Mapping[str, Any]) -> dict[str, Any]:
+        """Check and complete a job's resolved config while the grid is planned, before
+        any job runs. A ``ValueError`` is a usage error (the CLI exits 2 and starts
+        nothing); the returned dict is the job's config (hashed into the result key).
+        Default: unchanged.
+        """
+        return dict(config)
+
     def begin_phase(self, phase: str, **info: Any) -> None:
         """Called before each phase; ``info`` carries e.g. ``total_steps``."""
         if phase not in PHASES:

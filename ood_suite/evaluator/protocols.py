@@ -11,7 +11,11 @@ zeroshot-b      pretrain(Train) -> adapt_b(Train) -> evaluate(target)        ada
 fewshot-a       pretrain(Train) -> adapt_a(target) -> evaluate(target)       adapt only
 fewshot-b       pretrain(Train) -> adapt_b(target) -> evaluate(target)       adapt only
 oracle          scratch(target) -> evaluate(target)                          scratch
+evaluate        evaluate(target)                                             none
 ==============  ===========================================================  ==========
+
+``evaluate`` runs no learning stage: it scores an agent as it comes (a pretrained policy,
+``--agent pretrained``; the random floor).
 
 "Train" is the target's training counterpart in the catalog (``DistTrain`` for
 ``UnseenDist``); an env outside the catalog is its own Train env. Aliases: ``zeroshot``
@@ -56,6 +60,8 @@ PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (
              "evaluated on the target"),
     Protocol("oracle", ((SCRATCH, "target"), (EVALUATE, "target")),
              "trained from scratch on the target with its reward (upper bound, §8.1)"),
+    Protocol("evaluate", ((EVALUATE, "target"),),
+             "no learning: the agent as it comes (e.g. pretrained weights) on the target"),
 )}
 ALIASES = {"zeroshot": "zeroshot-a", "fewshot": "fewshot-b", "scratch": "oracle"}
 
@@ -156,6 +162,12 @@ def resolve_config(agent_cls: type, budget: str, overrides: tuple[tuple[str, Any
         cfg = B.validate(cfg)
     except B.BudgetError as e:
         raise ConfigError(str(e)) from None
+    prepare = getattr(agent_cls, "prepare_config", None)
+    if prepare is not None:
+        try:
+            cfg = dict(prepare(cfg))
+        except ValueError as e:  # e.g. a missing weights file: a usage error, not a job's
+            raise ConfigError(f"agent {agent_cls.__name__}: {e}") from None
     if cfg["obs_mode"] not in ("pixels", "state", "both"):
         raise ConfigError(f"obs_mode={cfg['obs_mode']!r}; valid: pixels, state, both")
     if not isinstance(cfg["env_kwargs"], dict):
