@@ -22,8 +22,9 @@ object, another format version, tensors that do not fit the config — raises
 :class:`WeightsError`, with a one-line message.
 
 Size: the ``small`` preset's policy on WalkerWalk (6 actions) is 2.41 M parameters,
-9.66 MB in float32, under the 10 MB a committed file may take; ``dtype="float16"`` halves
-it (its effect on the actions is measured in tests/test_pretrained.py).
+9.66 MB in float32, under the 10 MB a committed file may take, so float32 is the default.
+``dtype="float16"`` halves it but is not exact: the posterior's mode is an argmax over
+categorical classes, and rounding can flip it (tests/test_pretrained.py measures both).
 
 Command line (the export of a finished job, with the command and commit that made it)::
 
@@ -116,20 +117,23 @@ class PolicyNet(nn.Module):
 
 # -- reading a full checkpoint -------------------------------------------------------------
 def _newest_checkpoint(job_dir: str) -> str:
-    """The newest checkpoint of a job dir whose manifest verifies (read-only: unlike
-    ``Checkpoints.latest_good`` nothing is renamed)."""
-    from ood_suite.evaluator.checkpoint import CheckpointError, verify
+    """The newest checkpoint of a job dir whose agent file matches its manifest. Only that
+    file is checked (a finished job has deleted the replay files that mid-stage manifests
+    list), and nothing is renamed: unlike ``Checkpoints.latest_good`` this is read-only."""
     root = os.path.join(job_dir, "ckpt")
     names = sorted(n for n in os.listdir(root) if n.startswith("ckpt-")) \
         if os.path.isdir(root) else []
     for name in reversed(names):
         path = os.path.join(root, name)
         try:
-            verify(path, job_dir)
-        except (CheckpointError, OSError, ValueError):
-            continue
-        return path
-    raise WeightsError(f"{job_dir}: no verified checkpoint under ckpt/")
+            with open(os.path.join(path, "MANIFEST.json")) as f:
+                size, sha = json.load(f)["files"]["agent"]
+            agent = os.path.join(path, "agent")
+            if os.path.getsize(agent) == size and _sha256(agent) == sha:
+                return path
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+    raise WeightsError(f"{job_dir}: no checkpoint under ckpt/ whose agent file verifies")
 
 
 def _job_facts(ckpt_dir: str) -> dict[str, Any]:
@@ -147,8 +151,11 @@ def _job_facts(ckpt_dir: str) -> dict[str, Any]:
     runner = os.path.join(ckpt_dir, "runner.json")
     if os.path.isfile(runner):
         with open(runner) as f:
-            facts["env_steps"] = int(sum(p.get("env_steps", 0)
-                                         for p in json.load(f).get("phases", [])))
+            rs = json.load(f)
+        k = int(rs["stage"])
+        done = rs["phases"][:k + 1] if rs["end"] else rs["phases"][:k]
+        facts["env_steps"] = int(sum(p["env_steps"] for p in done)
+                                 + (0 if rs["end"] else rs["stage_state"]["env_steps"]))
     return facts
 
 
