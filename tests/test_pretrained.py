@@ -3,6 +3,7 @@ protocol: export → load acts exactly as the full agent, the file stays under 1
 unusable file is one WeightsError, and a pretrained agent is scored without learning."""
 from __future__ import annotations
 
+import json
 import os
 import tomllib
 from pathlib import Path
@@ -110,8 +111,53 @@ def test_export_keeps_only_the_acting_modules_and_the_provenance(weights):
     assert n_kept < 0.8 * n_full    # no decoder, reward/continue heads or critics
 
 
-def test_export_from_a_job_dir_reads_the_provenance_the_job_recorded(tmp_path):
-    """A real (tiny) oracle job from pixels; the export takes its job dir."""
+def _job_dir(tmp_path: Path, agent: DreamerV3, steps=(6, 12)) -> Path:
+    """A job dir as the runner leaves it (job.json, ckpt/ through the evaluator's own
+    Checkpoints writer, mid-stage checkpoints listing replay files the job has deleted);
+    the slow test below checks the same on a real job."""
+    from ood_suite.evaluator.checkpoint import Checkpoints
+    job = resolve(JobSpec("oracle", "OOD/WalkerWalk-Train-v0", "oracle", "smoke", 1))
+    d = tmp_path / "job"
+    d.mkdir()
+    (d / "job.json").write_text(json.dumps(job.to_dict(), default=str))
+    ckpts = Checkpoints(str(d / "ckpt"), str(d), log=lambda m: None)
+    for n in steps:
+        end = n == steps[-1]
+        rs = {"stage": 0, "end": end, "phases": [{"env_steps": n}] if end else [],
+              "stage_state": None if end else {"env_steps": n}}
+
+        def writer(tmp, rs=rs):
+            agent.save(os.path.join(tmp, "agent"))
+            Path(tmp, "runner.json").write_text(json.dumps(rs))
+        ckpts.save(0, n, end, writer, {}, None if end else {"replay/stage00/c0.npz": (1, "x")})
+    return d
+
+
+def test_export_from_a_job_dir_takes_its_newest_good_checkpoint(tmp_path):
+    d = _job_dir(tmp_path, _trained_like())
+    out = str(tmp_path / "w.pt")
+    assert export_main([str(d), out, "--command", "ood-eval ...", "--commit", "abc"]) == 0
+    prov = load_policy(out)[1]["provenance"]
+    assert (prov["agent"], prov["env"], prov["budget"], prov["seed"], prov["env_steps"],
+            prov["agent_version"], prov["commit"]) == \
+        ("oracle", "OOD/WalkerWalk-Train-v0", "smoke", 1, 12, Oracle.version, "abc")
+    # a damaged newest checkpoint: the previous one, mid-stage (the replay files its
+    # manifest lists went with the finished job; only the agent file matters here)
+    ckpt = d / "ckpt"
+    names = sorted(p.name for p in ckpt.iterdir())
+    (ckpt / names[-1] / "agent").write_bytes(b"damaged")
+    assert export_main([str(d), out, "--command", "c", "--commit", "c"]) == 0
+    assert load_policy(out)[1]["provenance"]["env_steps"] == 6
+    assert sorted(p.name for p in ckpt.iterdir()) == names           # read-only: no rename
+    (ckpt / names[0] / "agent").write_bytes(b"damaged")
+    with pytest.raises(WeightsError, match="no checkpoint"):
+        export_policy(str(d), out, command="c", commit="c")
+
+
+@pytest.mark.slow
+def test_export_from_a_real_job_dir(tmp_path):
+    """A real (tiny) oracle job from pixels; the export takes its job dir (slow: ~15 s
+    on 2 loaded cores, mostly making the MuJoCo envs)."""
     over = (("preset", "tiny"), ("scratch_steps", 12), ("episode_steps", 6),
             ("eval_episodes", 1), ("prefill", 6), ("batch_size", 2), ("seq_len", 4),
             ("train_ratio", 2), ("checkpoint_every", 6), ("num_envs", 1))
@@ -152,9 +198,12 @@ def test_float16_export_halves_the_file_and_barely_moves_the_actions(tmp_path):
     obs, first = _episodes(1)
     a32 = _actions(Pretrained(OBS, ACT, {"weights": str(tmp_path / "a32.pt")}), obs, first)
     a16 = _actions(Pretrained(OBS, ACT, {"weights": str(tmp_path / "a16.pt")}), obs, first)
-    # rounding each weight to 11 significant bits moves the actions by ~1e-3 (measured:
-    # max 3e-3 here), far below the actor's smallest std (0.1)
-    assert 0 < np.abs(a16 - a32).max() < 2e-2
+    # tiny preset: rounding each weight to 11 significant bits moves the actions by < 1e-3
+    # (measured: max 6.6e-4, mean 1.9e-4). Not so in general: with the small preset's
+    # 32 x 32 latents the same export flipped the posterior's argmax classes and moved
+    # actions by up to 0.82 (mean 0.10; perturbed untrained weights, measured once), so
+    # float32, which fits 10 MB (test above), is the default and float16 only a fallback.
+    assert 0 < np.abs(a16 - a32).max() < 1e-2
 
 
 # -- unusable files: one error type, one line ----------------------------------------------
@@ -226,9 +275,19 @@ def test_pretrained_job_runs_with_no_learning_stage(weights, tmp_path):
     assert result["phases"][0]["updates"] == 0
     m = result["metrics"]
     assert m["episodes"] == 2 and m["lengths"] == [5, 5]
-    # under a learning protocol it still never learns: no replay, no train call
-    job = resolve(JobSpec(TARGET, "OOD/WalkerWalk-Train-v0", "oracle", "smoke", 0,
-                          over + (("scratch_steps", 5), ("prefill", 0))))
+    # other weights at the same path: another result key, and the planned job refuses them
+    export_policy(_checkpoint(tmp_path, _trained_like(seed=5)), weights[0], **PROV)
+    again = resolve(JobSpec(TARGET, "OOD/WalkerWalk-UnseenGravity-v0", "evaluate", "smoke",
+                            0, over))
+    assert again.config_hash != job.config_hash
+    with pytest.raises(WeightsError, match="changed since the job was planned"):
+        Pretrained(OBS, ACT, job.config)
+
+
+def test_pretrained_never_learns_under_a_learning_protocol(weights, tmp_path):
+    over = (("weights", weights[0]), ("eval_episodes", 1), ("episode_steps", 5),
+            ("num_envs", 1), ("scratch_steps", 5), ("prefill", 0))
+    job = resolve(JobSpec(TARGET, "OOD/WalkerWalk-Train-v0", "oracle", "smoke", 0, over))
     result = run_job(job, RunOptions(runs_dir=str(tmp_path), tensorboard=False))
     assert [(p["phase"], p["updates"]) for p in result["phases"]] == [(SCRATCH, 0),
                                                                       (EVALUATE, 0)]

@@ -220,8 +220,11 @@ def export_policy(source: str, out: str, *, command: str, commit: str,
     wm, behavior = state["wm"], state["behavior"]
     modules = {"encoder": _sub_state(wm, "encoder."), "dynamics": _sub_state(wm, "dynamics."),
                "actor": _sub_state(behavior, "actor.")}
-    image_shape = _image_shape_of(modules["encoder"], cfg)
-    action_dim = int(modules["actor"]["net.head.weight"].shape[0]) // 2
+    head = modules["actor"].get("net.head.weight")
+    if head is None:
+        raise WeightsError(f"{path}: the checkpoint's actor has no output layer")
+    image_shape = _image_shape_of(modules["encoder"])
+    action_dim = int(head.shape[0]) // 2      # the actor outputs a mean and a std per action
     prov = {**{"agent": name}, **{k: v for k, v in facts.items() if v is not None},
             **{k: v for k, v in provenance.items() if v is not None}}
     prov.update(command=str(command), commit=str(commit), source_sha256=_sha256(path))
@@ -248,8 +251,7 @@ def export_policy(source: str, out: str, *, command: str, commit: str,
     return {**header, "bytes": os.path.getsize(out)}
 
 
-def _image_shape_of(encoder_state: Mapping[str, torch.Tensor], cfg: Mapping[str, Any]
-                    ) -> tuple[int, int, int]:
+def _image_shape_of(encoder_state: Mapping[str, torch.Tensor]) -> tuple[int, int, int]:
     """(H, W, C): C from the first conv, H from the number of stride-2 stages (to 4×4)."""
     convs = sorted(int(k.split(".")[1]) for k in encoder_state if k.endswith(".weight")
                    and encoder_state[k].ndim == 4)
