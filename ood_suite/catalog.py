@@ -66,7 +66,16 @@ TRAIN_DEFAULTS: dict[str, Any] = {
     "goal_band": (0.0, 0.5),
     "block_mass": 2.0,
     "dist_split": None,
+    "camera": "task",
 }
+
+# Named camera settings (the `camera` kwarg). "task": the task's own camera (DMC: the
+# camera DreamerV3 renders; Fetch: the suite's view), its own elevation. "paper": the
+# supplementary's Train camera (§8.2): azimuth 0 deg, elevation PAPER_ELEVATION deg below
+# the horizon, i.e. the task's camera pitched about its look-at point (BENCHMARK.md says
+# what that shows per task). UnseenView turns either about the vertical axis.
+CAMERA_SETTINGS = ("task", "paper")
+PAPER_ELEVATION = 15.0
 
 # Valid ranges of the shift kwargs (closed intervals); a value outside -> ValueError.
 KWARG_RANGES: dict[str, tuple[float, float]] = {

@@ -18,6 +18,42 @@ ENV_KWARGS = ("obs_mode", "size", "action_repeat", "render_mode")
 OBS_MODES = ("pixels", "state", "both")
 
 
+class Context(dict):
+    """An episode context: a read-only dict (nested dicts too, lists become tuples).
+
+    Every step's ``info["context"]`` is this one object, handed out without a copy (a deep
+    copy per step cost a fifth of a state-mode step); a write raises ``TypeError`` instead
+    of changing what later steps report. ``dict(ctx)`` gives a mutable shallow copy.
+    """
+
+    __slots__ = ()
+
+    def _read_only(self, *args, **kwargs):
+        raise TypeError("the episode context is read-only; copy it first (dict(ctx))")
+
+    __setitem__ = __delitem__ = __ior__ = _read_only
+    clear = pop = popitem = setdefault = update = _read_only
+
+    def __reduce__(self):   # pickle and copy without __setitem__
+        return (Context, (dict(self),))
+
+    def __copy__(self):
+        return self
+
+    def __deepcopy__(self, memo):
+        return self
+
+
+def freeze(value: Any) -> Any:
+    """``value`` with every dict made a ``Context`` and every list a tuple (recursively)."""
+    if isinstance(value, dict):
+        return value if isinstance(value, Context) else Context(
+            (k, freeze(v)) for k, v in value.items())
+    if isinstance(value, (list, tuple)):
+        return tuple(freeze(v) for v in value)
+    return value
+
+
 def resolve_params(task: str, variant: str, overrides: Mapping[str, Any]) -> dict[str, Any]:
     """Train defaults <- variant kwargs <- user overrides, validated.
 
@@ -29,7 +65,16 @@ def resolve_params(task: str, variant: str, overrides: Mapping[str, Any]) -> dic
         valid = ", ".join(sorted(set(catalog.TRAIN_DEFAULTS) | set(ENV_KWARGS)))
         raise TypeError(f"unknown kwarg(s) {sorted(unknown)} for OOD/{task}-{variant}; "
                         f"valid: {valid}")
-    p = {**catalog.TRAIN_DEFAULTS, **catalog.VARIANTS[variant].kwargs, **overrides}
+    own = catalog.VARIANTS[variant].kwargs
+    p = {**catalog.TRAIN_DEFAULTS, **own, **overrides}
+    if p["camera"] not in catalog.CAMERA_SETTINGS:
+        raise ValueError(f"camera={p['camera']!r}; valid: "
+                         f"{', '.join(map(repr, catalog.CAMERA_SETTINGS))}")
+    if p["camera"] == "paper":
+        if p["elevation"] is not None:
+            raise ValueError("elevation cannot be set with camera='paper': it fixes the "
+                             f"elevation at {catalog.PAPER_ELEVATION:g} deg")
+        p["elevation"] = catalog.PAPER_ELEVATION
 
     def in_range(name: str, value: float) -> None:
         lo, hi = catalog.KWARG_RANGES[name]
@@ -74,6 +119,13 @@ def resolve_params(task: str, variant: str, overrides: Mapping[str, Any]) -> dic
     only_for("dist_split", catalog.DIST_TASKS, p["dist_split"] is not None)
     if p["dist_split"] is not None and "friction_scale" in overrides:
         raise ValueError("friction_scale cannot be set with dist_split: the split samples it")
+    if p["dist_split"] != own.get("dist_split"):
+        # the split is what DistTrain / UnseenDist are, not a severity: another value would
+        # build another ID's env under this one's name (and its eval_seeds)
+        other = {None: "Train", "train": "DistTrain", "test": "UnseenDist"}.get(p["dist_split"])
+        hint = f"; make OOD/{task}-{other}-v0 instead" if other else ""
+        raise ValueError(f"dist_split={p['dist_split']!r} contradicts OOD/{task}-{variant}-v0 "
+                         f"(dist_split={own.get('dist_split')!r}){hint}")
     return p
 
 

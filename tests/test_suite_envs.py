@@ -235,12 +235,6 @@ def test_bad_actions_raise(action):
         env.step(action)
 
 
-def test_step_before_reset_raises():
-    env = gym.make("OOD/WalkerWalk-Train-v0", obs_mode="state").unwrapped
-    with pytest.raises(RuntimeError, match="reset"):
-        env.step(np.zeros(6, np.float32))
-
-
 def test_cli_list_table_and_json():
     from ood_suite.cli import main
     assert main(["list", "--json"]) == 0

@@ -9,7 +9,7 @@ one seeded ``np.random.Generator`` per env, the episode context, action checks a
 from __future__ import annotations
 
 import atexit
-import copy
+import os
 import weakref
 from typing import Any
 
@@ -37,6 +37,51 @@ def _rearm_exit_hook() -> None:
     atexit.register(_close_open_envs)
 
 
+# A process that forks after it made an EGL context leaves its child a GL state that is
+# not usable there: the child's first render blocks forever (software Mesa). The pid that
+# made the first context is inherited by a forked child, which then refuses to render
+# with a clear error instead of hanging. spawn / forkserver children start clean.
+_GL_PID: int | None = None
+_FORKED_AFTER_GL = False
+
+
+def _after_fork_in_child() -> None:
+    global _FORKED_AFTER_GL
+    _FORKED_AFTER_GL = _FORKED_AFTER_GL or _GL_PID is not None
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
+
+FORK_ERROR = ("this process was forked from one that had already rendered (it holds an EGL "
+              "context), so rendering here would hang; start workers with 'spawn' or "
+              "'forkserver': gym.make_vec(id, n) (the suite's vector entry point does), or "
+              "gym.make_vec(id, n, vectorization_mode='async', vector_kwargs={'context': "
+              "'spawn'}), or multiprocessing.set_start_method('spawn')")
+
+
+def gl_started() -> None:
+    """Called by a family just before it makes a GL context (first render of an env)."""
+    global _GL_PID
+    if _FORKED_AFTER_GL:
+        raise RuntimeError(FORK_ERROR)
+    if _GL_PID is None:
+        _GL_PID = os.getpid()
+
+
+def gl_made(env: "OODEnv") -> None:
+    """Called by a family right after it made a GL context: the GL libraries have just
+    registered their exit hooks (mujoco.egl's eglTerminate among them), so ours goes after
+    them and runs first."""
+    _OPEN_ENVS.add(env)
+    _rearm_exit_hook()
+
+
+def _rebuild(cls, task: str, variant: str, kwargs: dict, snapshot: dict) -> "OODEnv":
+    env = cls(task, variant, **kwargs)
+    env._restore(snapshot)
+    return env
+
+
 class OODEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
 
@@ -48,13 +93,26 @@ class OODEnv(gym.Env):
             raise ValueError(f"size={size!r} is out of range; valid: integers in [16, 1024]")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r}; valid: None, 'rgb_array'")
+        if task not in catalog.TASKS:
+            raise ValueError(f"task={task!r}; valid: {', '.join(catalog.TASKS)}")
+        if variant not in catalog.VARIANTS:
+            raise ValueError(f"variant={variant!r}; valid: {', '.join(catalog.VARIANTS)}")
+        if catalog.Entry(task, variant) not in catalog.ENTRIES:
+            raise ValueError(f"{variant} does not exist for {task}: "
+                             f"OOD/{task}-{variant}-v0 is not in the catalog (ood-suite list)")
+        if _FORKED_AFTER_GL and (obs_mode != "state" or render_mode is not None):
+            raise RuntimeError(FORK_ERROR)
         self.task, self.variant = task, variant
+        # what pickle rebuilds the env from (see __reduce__); families add theirs first
+        self._init_kwargs = {**getattr(self, "_init_kwargs", {}), "obs_mode": obs_mode,
+                             "size": size, "render_mode": render_mode, **shift_kwargs}
         self.spec_entry = catalog.Entry(task, variant)
         self.params = shifts.resolve_params(task, variant, shift_kwargs)
         self.obs_mode, self.size, self.render_mode = obs_mode, int(size), render_mode
         self._build()
         self.editor = shifts.ModelEditor(self.model)
-        self.context: dict[str, Any] = {}
+        self.context: shifts.Context = shifts.Context()
+        self._needs_reset = True
 
         n_act = self._action_dim()
         self.action_space = gym.spaces.Box(-1.0, 1.0, (n_act,), np.float32)
@@ -103,29 +161,68 @@ class OODEnv(gym.Env):
 
     # ---- Gymnasium API -----------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        if options:  # a vector env passes {} once it has taken its reset_mask out
+            raise ValueError(
+                f"reset(options={options!r}): this env takes no reset options; a shift "
+                f"is set when the env is made (gym.make(id, gravity_scale=2.0)), so that "
+                f"the ID and its kwargs say what an episode was")
+        if self.spec is not None and self.spec.id != self.spec_entry.env_id \
+                and self.spec.namespace == catalog.NAMESPACE:
+            raise ValueError(f"{self.spec.id} was made as {self.spec_entry.env_id} (an env_id= "
+                             f"kwarg?): make {self.spec_entry.env_id} by its own ID")
         super().reset(seed=seed)
         ctx = shifts.sample_context(self.params, self.np_random)
         self.editor.restore()
         self._apply_context(ctx)
         self._reset_sim(ctx)
-        self.context = ctx
-        obs = self._observation()
-        if self not in _OPEN_ENVS:
-            _OPEN_ENVS.add(self)
-            _rearm_exit_hook()
-        return obs, {"context": copy.deepcopy(ctx), **self._reset_info()}
+        self.context = shifts.freeze(ctx)
+        self._needs_reset = False
+        return self._observation(), {"context": self.context, **self._reset_info()}
 
     def step(self, action):
-        if not self.context:
-            raise RuntimeError("call reset() before step()")
+        if self._needs_reset:
+            raise gym.error.ResetNeeded(
+                "call reset() before step()" if not self.context else
+                "the episode has ended (terminated or truncated): call reset() before "
+                "step()")
         action = self._check_action(action)
         reward, terminated, truncated, info = self._step_sim(action)
-        info["context"] = copy.deepcopy(self.context)
+        self._needs_reset = terminated or truncated
+        info["context"] = self.context
         return self._observation(), float(reward), terminated, truncated, info
 
     def close(self) -> None:
         _OPEN_ENVS.discard(self)
         super().close()
+
+    # ---- pickle / copy: rebuilt from the constructor's arguments, then the state restored
+    def __reduce__(self):
+        return (_rebuild, (type(self), self.task, self.variant, dict(self._init_kwargs),
+                           self._snapshot()))
+
+    def _snapshot(self) -> dict[str, Any]:
+        snap = {"spec": self.spec, "np_random": self._np_random,
+                "np_random_seed": self._np_random_seed, "needs_reset": self._needs_reset,
+                "context": self.context, "sim": None}
+        if self.context:   # reset at least once: the episode's simulation state too
+            snap["sim"] = self._sim_snapshot()
+        return snap
+
+    def _restore(self, snap: dict[str, Any]) -> None:
+        self.spec = snap["spec"]
+        self._np_random, self._np_random_seed = snap["np_random"], snap["np_random_seed"]
+        self._needs_reset = snap["needs_reset"]
+        if snap["sim"] is not None:
+            self.editor.restore()
+            self._apply_context(dict(snap["context"]))  # fills in what it has already
+            self.context = snap["context"]
+            self._sim_restore(snap["sim"])
+
+    def _sim_snapshot(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def _sim_restore(self, sim: dict[str, Any]) -> None:
+        raise NotImplementedError
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -136,10 +233,11 @@ class OODEnv(gym.Env):
         a = np.asarray(action, dtype=np.float32)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action has shape {a.shape}; expected {self.action_space.shape}")
-        if not np.all(np.isfinite(a)):
+        lo, hi = a.min(), a.max()   # NaN propagates into both; two reductions, no temporaries
+        if not (np.isfinite(lo) and np.isfinite(hi)):
             raise ValueError(f"action contains NaN or inf: {a}")
         # Out-of-range actions are clipped, as the actuators would saturate anyway.
-        return np.clip(a, -1.0, 1.0)
+        return a if -1.0 <= lo and hi <= 1.0 else np.clip(a, -1.0, 1.0)
 
     def _observation(self):
         if self.obs_mode == "state":

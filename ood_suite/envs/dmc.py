@@ -16,7 +16,7 @@ from dm_control import suite
 from dm_control.mujoco.engine import Camera
 
 from ood_suite import catalog, shifts
-from ood_suite.envs.base import OODEnv
+from ood_suite.envs.base import OODEnv, gl_made, gl_started
 
 # Reacher: arm 0.12 + hand 0.12 to the finger (reacher.xml), the radius goals live in.
 REACHER_WORKSPACE = 0.24
@@ -29,6 +29,7 @@ class DMCEnv(OODEnv):
         if not (isinstance(action_repeat, (int, np.integer)) and 1 <= action_repeat <= 8):
             raise ValueError(f"action_repeat={action_repeat!r} is out of range; valid: 1..8")
         self.action_repeat = int(action_repeat)
+        self._init_kwargs = {"action_repeat": self.action_repeat}
         self._camera: Camera | None = None
         super().__init__(task, variant, **kwargs)
         self.metadata = {**self.metadata,
@@ -106,17 +107,57 @@ class DMCEnv(OODEnv):
         return reward, terminated, bool(last and not terminated), {}
 
     def _render_frame(self, size: int) -> np.ndarray:
-        if self._camera is None or self._camera_size != size:
+        new = self._camera is None or self._camera_size != size
+        if new:
+            gl_started()
             self._camera = Camera(self._physics, height=size, width=size,
                                   camera_id=self.camera_id)
             self._camera_size = size
         self._camera.update()
-        return np.array(self._camera.render(), copy=True)  # the buffer is reused
+        frame = np.array(self._camera.render(), copy=True)  # the buffer is reused
+        if new:
+            gl_made(self)
+        return frame
 
     def _state(self) -> np.ndarray:
-        obs = self._dm.task.get_observation(self._physics)
+        # the observation dm_control computed in its own reset / step (not a second time)
+        obs = self._timestep.observation
         return np.concatenate([np.asarray(obs[k], np.float64).ravel() for k in self._obs_keys])
+
+    # ---- pickle: what an episode changes beyond the context (see OODEnv.__reduce__) ----
+    # model fields a task's episode start writes: Reacher's target (geom_pos, geom_size),
+    # Quadruped Escape's terrain (hfield_data) (grep of dm_control 1.0.44 suite/*.py);
+    # the context's own fields are re-applied from it
+    _EPISODE_MODEL_FIELDS = ("geom_pos", "geom_size", "hfield_data")
+
+    def _sim_snapshot(self) -> dict[str, Any]:
+        m, d = self.model, self.data
+        state = np.empty(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(m, d, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        dm = self._dm
+        return {"state": state, "timestep": self._timestep,
+                "model": {f: getattr(m, f).copy() for f in self._EPISODE_MODEL_FIELDS},
+                "task_random": dm.task._random, "step_count": dm._step_count,
+                "reset_next_step": dm._reset_next_step}
+
+    def _sim_restore(self, sim: dict[str, Any]) -> None:
+        m, d = self.model, self.data
+        for f, v in sim["model"].items():
+            getattr(m, f)[:] = v
+        mujoco.mj_setState(m, d, sim["state"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(m, d)
+        dm = self._dm
+        dm.task._random = sim["task_random"]
+        dm._step_count, dm._reset_next_step = sim["step_count"], sim["reset_next_step"]
+        self._timestep = sim["timestep"]
 
     def close(self) -> None:
         self._camera = None
+        # Free the GL contexts now (they are made again if the env renders again): left to
+        # dm_control's exit hook, they outlive the EGL display that mujoco.egl (Fetch's
+        # renderer) terminates at exit, and the process ends with EGL_BAD_DISPLAY tracebacks.
+        physics = self._physics
+        with physics._contexts_lock:   # dm_control 1.0.44 has no public call for this
+            if physics._contexts:
+                physics._free_rendering_contexts()
         super().close()

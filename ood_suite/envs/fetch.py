@@ -83,7 +83,7 @@ with contextlib.redirect_stderr(io.StringIO()):
     from gymnasium_robotics.envs.fetch.slide import MujocoFetchSlideEnv
 
 from ood_suite import shifts
-from ood_suite.envs.base import OODEnv
+from ood_suite.envs.base import OODEnv, gl_made, gl_started
 
 EPISODE_STEPS = 50
 CONTROL_HZ = 25  # 20 substeps x 2 ms
@@ -222,6 +222,7 @@ class FetchEnv(OODEnv):
             raise ValueError(f"action_repeat={action_repeat!r}; valid: 1 (Fetch runs at its "
                              f"native {CONTROL_HZ} Hz control, 50 steps per episode)")
         self.action_repeat = 1
+        self._init_kwargs = {"action_repeat": 1}
         self._renderers: dict[int, mujoco.Renderer] = {}
         self._frame_cache: tuple[int, int, np.ndarray] | None = None
         self._version = 0   # bumped whenever the simulation state changes
@@ -310,10 +311,11 @@ class FetchEnv(OODEnv):
         self._base.goal = np.asarray(goal, np.float64).copy()
         self._obs = self._base._get_obs()
         self._place_target()
-        self.context["goal"] = [float(g) for g in self._base.goal]
         centre = self._base.goal_center()
-        self.context["goal_radius"] = float(np.linalg.norm(
-            self._base.goal[:len(centre)] - centre))
+        self.context = shifts.freeze({
+            **self.context, "goal": [float(g) for g in self._base.goal],
+            "goal_radius": float(np.linalg.norm(self._base.goal[:len(centre)] - centre))})
+        self._base.goal_radius = self.context["goal_radius"]
 
     def _step_sim(self, action: np.ndarray):
         self._obs, reward, _, _, base_info = self._base.step(action.astype(np.float64))
@@ -321,6 +323,24 @@ class FetchEnv(OODEnv):
         self._version += 1
         info = {"is_success": float(base_info["is_success"])}
         return float(reward), False, self._steps >= EPISODE_STEPS, info
+
+    # ---- pickle (see OODEnv.__reduce__): the base env is rebuilt, its episode restored ----
+    def _sim_snapshot(self) -> dict[str, Any]:
+        m, d, base = self.model, self.data, self._base
+        state = np.empty(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(m, d, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        return {"state": state, "goal": base.goal.copy(), "goal_radius": base.goal_radius,
+                "base_np_random": base.np_random, "obs": self._obs, "steps": self._steps}
+
+    def _sim_restore(self, sim: dict[str, Any]) -> None:
+        m, d, base = self.model, self.data, self._base
+        mujoco.mj_setState(m, d, sim["state"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(m, d)
+        base.goal_band = self.context["goal_band"]
+        base.goal, base.goal_radius = sim["goal"].copy(), sim["goal_radius"]
+        base._np_random = sim["base_np_random"]
+        self._obs, self._steps = sim["obs"], sim["steps"]
+        self._place_target()
 
     def _reset_info(self) -> dict[str, Any]:
         return {"is_success": float(self._base._is_success(self._obs["achieved_goal"],
@@ -337,9 +357,11 @@ class FetchEnv(OODEnv):
             return cache[2].copy()   # render() after the step's observation: no re-render
         renderer = self._renderers.get(size)
         if renderer is None:
+            gl_started()
             self.model.vis.global_.offwidth = max(self.model.vis.global_.offwidth, size)
             self.model.vis.global_.offheight = max(self.model.vis.global_.offheight, size)
             renderer = self._renderers[size] = mujoco.Renderer(self.model, size, size)
+            gl_made(self)
         renderer.update_scene(self.data, camera=self._cam)
         frame = np.array(renderer.render(), copy=True)
         self._frame_cache = (self._version, size, frame)

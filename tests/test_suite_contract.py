@@ -1,0 +1,204 @@
+"""The first hour of a researcher with the suite: identity kwargs, ended episodes, pickling,
+vector envs, clean exits, the paper camera (issue 19)."""
+import copy
+import pickle
+import subprocess
+import sys
+import textwrap
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ood_suite
+from ood_suite import catalog
+
+
+def _actions(env, n, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-1, 1, (n, *env.action_space.shape)).astype(np.float32)
+
+
+# ---- identity: the ID says what the env is -------------------------------------------------
+@pytest.mark.parametrize("kwargs, message", [
+    ({"task": "WalkerWalk"}, "task cannot be passed"),
+    ({"variant": "UnseenGoal"}, "variant cannot be passed"),
+])
+def test_task_and_variant_kwargs_are_refused(kwargs, message):
+    with pytest.raises(TypeError, match=message):
+        gym.make("OOD/ReacherHard-Train-v0", **kwargs)
+
+
+def test_an_env_id_override_is_refused_at_reset():
+    env = gym.make("OOD/ReacherHard-Train-v0", env_id="OOD/ReacherHard-UnseenGoal-v0",
+                   obs_mode="state")
+    with pytest.raises(ValueError, match="was made as OOD/ReacherHard-UnseenGoal-v0"):
+        env.reset(seed=0)
+
+
+@pytest.mark.parametrize("env_id, split", [("OOD/WalkerWalk-UnseenDist-v0", None),
+                                           ("OOD/WalkerWalk-UnseenDist-v0", "train"),
+                                           ("OOD/WalkerWalk-Train-v0", "test")])
+def test_dist_split_cannot_change_the_ids_split(env_id, split):
+    with pytest.raises(ValueError, match="contradicts"):
+        gym.make(env_id, dist_split=split)
+
+
+def test_the_ids_own_dist_split_is_accepted():
+    gym.make("OOD/WalkerWalk-UnseenDist-v0", dist_split="test", obs_mode="state").close()
+
+
+def test_unknown_task_or_variant_of_the_class_is_a_value_error():
+    from ood_suite.envs.dmc import DMCEnv
+    with pytest.raises(ValueError, match="variant='Heavy'; valid: Train"):
+        DMCEnv("ReacherHard", "Heavy")
+    with pytest.raises(ValueError, match="does not exist for ReacherHard"):
+        DMCEnv("ReacherHard", "HeavyBlock")
+
+
+def test_reset_options_are_refused_and_an_empty_dict_is_fine():
+    env = gym.make("OOD/WalkerWalk-Train-v0", obs_mode="state")
+    with pytest.raises(ValueError, match="takes no reset options"):
+        env.reset(seed=0, options={"gravity_scale": 2})
+    env.reset(seed=0, options={})   # what a vector env passes once reset_mask is taken out
+
+
+def test_eval_seeds_refuse_an_unknown_id():
+    with pytest.raises(KeyError, match="Did you mean: OOD/ReacherHard-Train-v0"):
+        ood_suite.eval_seeds("OOD/ReacherHard-Trian-v0")
+    with pytest.raises(KeyError, match="neither in the catalog"):
+        ood_suite.eval_seeds("NoSuchEnv-v0")
+    assert len(ood_suite.eval_seeds("Pendulum-v1", 2)) == 2   # a registered non-suite env
+
+
+# ---- an ended episode must be reset ---------------------------------------------------------
+@pytest.mark.parametrize("env_id, steps", [("OOD/ReacherHard-Train-v0", 500),
+                                           ("OOD/FetchReach-Train-v0", 50)])
+def test_step_after_the_episode_ended_raises_reset_needed(env_id, steps):
+    env = gym.make(env_id, obs_mode="state")
+    env.reset(seed=0)
+    for i, a in enumerate(_actions(env, steps)):
+        *_, terminated, truncated, _ = env.step(a)
+        assert (terminated or truncated) == (i == steps - 1)
+    with pytest.raises(gym.error.ResetNeeded, match="episode has ended"):
+        env.step(env.action_space.sample())
+    env.reset(seed=1)
+    env.step(env.action_space.sample())   # a reset makes it steppable again
+
+
+def test_step_before_the_first_reset_raises_reset_needed():
+    env = gym.make("OOD/WalkerWalk-Train-v0", obs_mode="state").unwrapped
+    with pytest.raises(gym.error.ResetNeeded, match="before step"):
+        env.step(np.zeros(6, np.float32))
+
+
+def test_the_context_is_read_only_and_shared_by_the_episodes_steps():
+    env = gym.make("OOD/WalkerWalk-UnseenDist-v0", obs_mode="state")
+    _, info = env.reset(seed=0)
+    *_, info1 = env.step(env.action_space.sample())
+    assert info1["context"] is info["context"]
+    with pytest.raises(TypeError, match="read-only"):
+        info["context"]["gravity_scale"] = 3.0
+    with pytest.raises(TypeError, match="read-only"):
+        info["context"]["masses"]["torso"] = 1.0
+    assert pickle.loads(pickle.dumps(info["context"])) == info["context"]
+    mutable = dict(info["context"])
+    mutable["split"] = "x"   # a copy is the user's own
+
+
+# ---- pickle and deepcopy: rebuilt from the spec, state restored, the same continuation ----
+@pytest.mark.parametrize("env_id", ["OOD/ReacherHard-UnseenGoal-v0", "OOD/WalkerWalk-UnseenDist-v0",
+                                    "OOD/FetchPush-UnseenObject-v0", "OOD/FetchReach-Train-v0"])
+@pytest.mark.parametrize("how", ["pickle", "deepcopy"])
+def test_a_copied_env_continues_the_episode_bit_for_bit(env_id, how):
+    env = gym.make(env_id)
+    env.reset(seed=7)
+    acts = _actions(env, 12, seed=1)
+    for a in acts[:6]:
+        env.step(a)
+    twin = pickle.loads(pickle.dumps(env)) if how == "pickle" else copy.deepcopy(env)
+    assert twin.spec.id == env_id
+    for a in acts[6:]:
+        o1, r1, te1, tr1, i1 = env.step(a)
+        o2, r2, te2, tr2, i2 = twin.step(a)
+        np.testing.assert_array_equal(o1, o2)
+        assert (r1, te1, tr1) == (r2, te2, tr2) and i1 == i2
+    # and the next episode too (the generator travelled with it)
+    np.testing.assert_array_equal(env.reset()[0], twin.reset()[0])
+
+
+def test_an_env_pickles_before_its_first_reset():
+    env = gym.make("OOD/FetchSlide-Train-v0", obs_mode="state")
+    twin = pickle.loads(pickle.dumps(env))
+    np.testing.assert_array_equal(env.reset(seed=3)[0], twin.reset(seed=3)[0])
+
+
+# ---- vector envs after the parent rendered; a clean exit ------------------------------------
+VEC_SCRIPT = textwrap.dedent("""
+    import sys, gymnasium as gym, ood_suite
+    if __name__ == "__main__":
+        gym.make("OOD/ReacherHard-Train-v0").reset(seed=0)   # the parent holds a GL context
+        kwargs = {} if sys.argv[1] == "default" else {"vectorization_mode": "async"}
+        envs = gym.make_vec("OOD/ReacherHard-UnseenView-v0", 2, **kwargs)
+        try:
+            obs, info = envs.reset(seed=[1, 2])
+            envs.step(envs.action_space.sample())
+            print(type(envs).__name__, obs.shape, info["context"]["azimuth"][0] != info["context"]["azimuth"][1])
+        finally:
+            envs.close()
+""")
+
+
+def _run(code, *args, timeout=120):
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_make_vec_default_runs_async_workers_after_the_parent_rendered():
+    out = _run(VEC_SCRIPT, "default")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "AsyncVectorEnv (2, 64, 64, 3) True"
+
+
+def test_forked_workers_of_a_rendering_parent_raise_instead_of_hanging():
+    out = _run(VEC_SCRIPT, "async", timeout=90)   # the old code hung here until the timeout
+    assert out.returncode != 0
+    assert "forked from one that had already rendered" in out.stderr
+
+
+def test_a_process_using_dmc_and_fetch_envs_exits_without_tracebacks():
+    code = textwrap.dedent("""
+        import gymnasium as gym, ood_suite
+        from gymnasium.utils.env_checker import check_env
+        for env_id in ("OOD/ReacherHard-Train-v0", "OOD/FetchReach-Train-v0"):
+            env = gym.make(env_id)
+            check_env(env.unwrapped, skip_render_check=True)
+            env.close()
+        gym.make("OOD/WalkerWalk-Train-v0").reset(seed=0)   # and one left open
+        print("ok")
+    """)
+    out = _run(code)
+    assert out.returncode == 0 and out.stdout.strip() == "ok"
+    assert "Traceback" not in out.stderr and "Exception ignored" not in out.stderr, out.stderr
+
+
+# ---- camera="paper": the supplementary's Train camera, measured on the live model -----------
+@pytest.mark.parametrize("task", list(catalog.TASKS))
+def test_paper_camera_is_azimuth_0_elevation_15_on_the_live_model(task):
+    own = gym.make(f"OOD/{task}-Train-v0", obs_mode="state")
+    paper = gym.make(f"OOD/{task}-Train-v0", obs_mode="state", camera="paper")
+    _, i_own = own.reset(seed=0)
+    _, i_paper = paper.reset(seed=0)
+    # measured from the camera frame MuJoCo renders with (DMC cam_xmat, Fetch mjv_cameraFrame)
+    assert i_paper["context"]["elevation"] == pytest.approx(15.0, abs=1e-6)
+    assert i_paper["context"]["azimuth"] == 0.0
+    # pitched about the horizontal right axis only: the heading of the view is unchanged
+    assert i_paper["context"]["camera_heading"] == pytest.approx(
+        i_own["context"]["camera_heading"], abs=1e-6)
+
+
+def test_paper_camera_refuses_an_elevation_and_unknown_settings():
+    with pytest.raises(ValueError, match="elevation cannot be set with camera='paper'"):
+        gym.make("OOD/WalkerWalk-Train-v0", camera="paper", elevation=20)
+    with pytest.raises(ValueError, match="camera='side'; valid: 'task', 'paper'"):
+        gym.make("OOD/WalkerWalk-Train-v0", camera="side")
