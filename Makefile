@@ -11,7 +11,7 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	# torch first, pinned: the CPU wheel; the package's own torch range then installs nothing more.
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[test,ray,stats]'
+	$(BIN)/pip install -q -e '.[agents,test,ray,stats]'
 	touch $@
 
 install: $(BIN)/.installed

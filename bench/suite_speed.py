@@ -1,12 +1,15 @@
 """Env speed: the suite's wrapper against raw dm_control, and AsyncVectorEnv 2 vs 1 worker.
 
-Raw dm_control does the same work per agent step as the wrapper: `action_repeat` control
-steps and one 64x64 render of the same camera. Two raw baselines: `physics.render` (what
+Pixels: raw dm_control does the same work per agent step as the wrapper: `action_repeat`
+control steps and one 64x64 render of the same camera. State (`obs_mode="state"`): raw is
+`action_repeat` control steps and the flat float64 vector of the last step's observation
+(`np.concatenate`, what a user of dm_control writes); the suite's ratio to it is reported. Two raw baselines: `physics.render` (what
 most code calls; it builds a camera per call) and a persistent `Camera` (what the wrapper
 uses). The overhead is reported against the faster one. Runs are interleaved (A B C A B C
 ...) and the median is reported, because this machine is shared and noisy.
 
-    MUJOCO_GL=egl python bench/suite_speed.py [--steps 300] [--reps 3] [--json bench/results/suite_speed.json]
+    MUJOCO_GL=egl python bench/suite_speed.py [--steps 300] [--reps 3] [--state-steps 3000]
+        [--no-async] [--json bench/results/suite_speed.json]
 """
 from __future__ import annotations
 
@@ -56,8 +59,25 @@ def raw_loop(task: str, steps: int, persistent: bool) -> float:
     return (steps - WARMUP) / (clock() - t0)
 
 
-def suite_loop(task: str, steps: int) -> float:
-    env = gym.make(f"OOD/{task}-Train-v0")
+def raw_state_loop(task: str, steps: int) -> float:
+    spec = catalog.TASKS[task]
+    env = suite.load(spec.domain, spec.task, task_kwargs={"random": 0})
+    env.reset()
+    acts = actions(steps, env.action_spec().shape[0])
+    t0 = 0.0
+    for i, a in enumerate(acts):
+        if i == WARMUP:
+            t0 = clock()
+        for _ in range(2):
+            ts = env.step(a)
+        np.concatenate([np.asarray(v, np.float64).ravel() for v in ts.observation.values()])
+        if ts.last():
+            env.reset()
+    return (steps - WARMUP) / (clock() - t0)
+
+
+def suite_loop(task: str, steps: int, obs_mode: str = "pixels") -> float:
+    env = gym.make(f"OOD/{task}-Train-v0", obs_mode=obs_mode)
     env.reset(seed=0)
     acts = actions(steps, env.action_space.shape[0])
     t0 = 0.0
@@ -94,6 +114,9 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--json", default=None)
     ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu")
+    ap.add_argument("--state-steps", type=int, default=3000,
+                    help="agent steps per state-mode run (cheap: no rendering)")
+    ap.add_argument("--no-async", action="store_true", help="skip the AsyncVectorEnv runs")
     args = ap.parse_args()
     global clock
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
@@ -107,10 +130,29 @@ def main() -> None:
         med = {k: statistics.median(v) for k, v in runs.items()}
         best_raw = max(med["raw_render"], med["raw_camera"])
         med["overhead_vs_best_raw_pct"] = 100.0 * (best_raw / med["suite"] - 1.0)
+        med["suite_over_best_raw"] = med["suite"] / best_raw
         results["tasks"][task] = med
         print(f"{task:12s} raw(physics.render) {med['raw_render']:6.1f}  raw(Camera) "
               f"{med['raw_camera']:6.1f}  suite {med['suite']:6.1f} agent steps/s  "
-              f"overhead {med['overhead_vs_best_raw_pct']:+.1f} %", flush=True)
+              f"overhead {med['overhead_vs_best_raw_pct']:+.1f} %  suite/raw "
+              f"{med['suite_over_best_raw']:.3f}", flush=True)
+    results["state"] = {}
+    for task in TASKS:
+        runs = {"raw": [], "suite": []}
+        for _ in range(args.reps):
+            runs["raw"].append(raw_state_loop(task, args.state_steps))
+            runs["suite"].append(suite_loop(task, args.state_steps, "state"))
+        med = {k: statistics.median(v) for k, v in runs.items()}
+        # the median of the per-rep ratios: each pair ran back to back under the same load
+        med["ratio"] = statistics.median(s / r for s, r in zip(runs["suite"], runs["raw"]))
+        results["state"][task] = med
+        print(f"{task:12s} state: raw {med['raw']:7.1f}  suite {med['suite']:7.1f} agent "
+              f"steps/s  suite/raw {med['ratio']:.3f}", flush=True)
+    if args.no_async:
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(results, f, indent=1)
+        return
     one = [vector_loop(1, args.steps) for _ in range(args.reps)]
     two = [vector_loop(2, args.steps) for _ in range(args.reps)]
     results["async"] = {"1_worker": statistics.median(one), "2_workers": statistics.median(two)}

@@ -67,13 +67,21 @@ def _matrices(ctx, results, envs):
 
 
 def across_tasks(ctx: Context, results, envs, resolved=()) -> tuple[str, list[str], dict]:
+    # Inert shifts (catalog: exact or measured) measure nothing OOD: shown in the table,
+    # kept out of every aggregate.
+    from ood_suite import catalog
+    inert = [e for e in envs if catalog.entry(e).inert]
+    envs = [e for e in envs if e not in inert]
     mats, why = _matrices(ctx, results, envs)
     lines = ["#### Across tasks (normalised: DMC return / 1000, Fetch success rate)", ""]
+    if inert:
+        lines.append(f"- Inert shifts, in the table but not in the aggregates "
+                     f"({len(inert)}; BENCHMARK.md, Inert shifts): {', '.join(inert)}.")
     cap = capped_normalised_note(resolved)
     if cap:
         lines.append(f"- {cap}")
     figs: list[str] = []
-    summary: dict = {"excluded_agents": why}
+    summary: dict = {"excluded_agents": why, "inert_envs": inert}
     for col, reason in why.items():
         lines.append(f"- **{col}**: missing from the aggregates ({reason}).")
     mask = S.complete_tasks(mats) if mats else np.zeros(len(envs), bool)

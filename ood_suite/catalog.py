@@ -145,6 +145,66 @@ VARIANTS: dict[str, Variant] = {
 }
 
 
+# ---- what is the paper's and what is this suite's ---------------------------------------
+# The supplementary (§6.3, §8.1, §8.2, Tables 5, 6, 8) names these task x variant pairs;
+# the reference is where. Train of every task: Table 6 lists the twelve tasks.
+_DIST_REF = "§8.2: 'Walker and Cheetah Unseen Dist.'"
+PAPER_PAIRS: dict[tuple[str, str], str] = {
+    **{(t, "Train"): "Table 6 (the task list)" for t in TASKS},
+    ("ReacherHard", "UnseenView"): "§8.1 (oracle ~954, DreamSAC ~321), Table 5",
+    ("FetchPush", "UnseenView"): "§6.3: 'FetchPush New View'",
+    ("ReacherHard", "UnseenGoal"): "§8.2: 'the Unseen Goal task (in FetchReach and Reacher)'",
+    ("FetchReach", "UnseenGoal"): "§8.2: 'the Unseen Goal task (in FetchReach and Reacher)'",
+    ("WalkerWalk", "UnseenGravity"): "Table 8: Walker-walk, gravity 1x -> 1.5x",
+    **{(t, v): _DIST_REF + ("" if t == "CheetahRun" else " (which Walker task: not said)")
+       for t in DIST_TASKS for v in ("DistTrain", "UnseenDist")},
+}
+# Variants the supplementary defines without naming a task for them: the tasks are ours.
+PAPER_VARIANTS_WITHOUT_TASKS = {
+    "UnseenObject": "§8.2: 'increase the number of dynamic objects from 1 to 3'",
+    "UnseenFriction": "§8.2: 'friction by 2.0x'",
+    "HeavyBlock": "§8.2: 'GymFetch Heavy Block', 'mass to 10kg'",
+}
+
+
+def source(task: str, variant: str) -> tuple[str, str]:
+    """("paper" | "paper-variant" | "suite", why): does the supplementary name this pair
+    ("paper"), define the variant but name no task for it ("paper-variant": the task choice
+    is ours), or name the variant on other tasks only ("suite": our extension)?"""
+    if (task, variant) in PAPER_PAIRS:
+        return "paper", PAPER_PAIRS[(task, variant)]
+    if variant in PAPER_VARIANTS_WITHOUT_TASKS:
+        return "paper-variant", PAPER_VARIANTS_WITHOUT_TASKS[variant] + "; no task named"
+    named = sorted(t for t, v in PAPER_PAIRS if v == variant)
+    return "suite", f"the supplementary names {variant} on {', '.join(named)} only"
+
+
+# Settings: the supplementary's, and this suite's own choices or extensions.
+SETTINGS: tuple[tuple[str, str, str], ...] = (
+    ("Train camera azimuth 0 deg, elevation 15 deg", "paper",
+     "§8.2; the suite's default keeps each task's own elevation, camera='paper' gives 15 deg"),
+    ("each task's own camera and elevation (the default), Fetch's close free camera", "suite",
+     "BENCHMARK.md, Train configuration and Fetch notes"),
+    ("UnseenView: azimuth ~ U[0, 90] deg", "paper", "§8.2"),
+    ("UnseenObject: 3 dynamic objects (Train 1)", "paper", "§8.2"),
+    ("n_objects=2", "suite", "a severity between Train and UnseenObject"),
+    ("ReacherHard, FetchReach: Train goals in the inner 50 %, UnseenGoal in the outer 20 % "
+     "of the workspace radius", "paper", "§8.2"),
+    ("FetchPush, FetchSlide Train goals in the inner-50 % annulus (not the base env's box)",
+     "suite", "the §8.2 rule carried over to the tasks it does not name"),
+    ("gravity x1.5, friction x2, block 2 -> 10 kg", "paper", "§8.2"),
+    ("Dist: torso mass, joint damping and contact friction together; DistTrain the lower "
+     "80 %, UnseenDist the upper 20 % of the range", "paper", "§8.2"),
+    ("Dist range x[0.5, 2] for each factor", "suite", "the supplementary gives no range"),
+)
+
+
+# Shifts that act on the model but, measured by `python -m ood_suite.inertness` (states,
+# rewards and first frames of fixed action sequences against Train, the same seeds), stay
+# below its tolerance: registered, labelled, and kept out of the OOD aggregates.
+PRACTICALLY_INERT: dict[str, str] = {}
+
+
 @dataclass(frozen=True)
 class Entry:
     task: str
@@ -171,7 +231,21 @@ class Entry:
 
     @property
     def inert(self) -> str | None:
-        return VARIANTS[self.variant].inert.get(self.task)
+        """Why the shift changes (practically) nothing here; None where it acts."""
+        return VARIANTS[self.variant].inert.get(self.task) or PRACTICALLY_INERT.get(self.env_id)
+
+    @property
+    def source(self) -> str:
+        """"paper", "paper-variant" or "suite" (see ``catalog.source``)."""
+        return source(self.task, self.variant)[0]
+
+    @property
+    def inert_kind(self) -> str | None:
+        """"exact" (provably no effect), "measured" (below the tolerance of
+        ood_suite.inertness) or None."""
+        if VARIANTS[self.variant].inert.get(self.task):
+            return "exact"
+        return "measured" if self.env_id in PRACTICALLY_INERT else None
 
 
 ENTRIES: tuple[Entry, ...] = tuple(

@@ -16,13 +16,16 @@ def catalog_rows() -> list[dict]:
                      "family": spec.family, "axis": var.axis,
                      "shift": {k: list(v) if isinstance(v, tuple) else v
                                for k, v in e.kwargs.items()},
-                     "train_id": e.train_id, "inert": e.inert})
+                     "train_id": e.train_id, "source": e.source,
+                     "source_note": catalog.source(e.task, e.variant)[1],
+                     "inert": e.inert, "inert_kind": e.inert_kind})
     return rows
 
 
 def _table(rows: list[dict]) -> str:
-    cols = ("id", "family", "axis", "shift", "train_id")
-    cells = [[json.dumps(r[c]) if c == "shift" else str(r[c]) for c in cols] for r in rows]
+    cols = ("id", "family", "axis", "shift", "train_id", "source", "inert")
+    cells = [[r["id"], r["family"], r["axis"], json.dumps(r["shift"]), r["train_id"],
+              r["source"], r["inert_kind"] or ""] for r in rows]
     widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
     line = lambda vals: "  ".join(v.ljust(w) for v, w in zip(vals, widths)).rstrip()
     return "\n".join([line(cols), line(["-" * w for w in widths]), *map(line, cells)])
@@ -48,9 +51,17 @@ def main(argv: list[str] | None = None) -> int:
                                f"{', '.join(valid)}\n")
         rows = [r for r in catalog_rows()
                 if args.task in (None, r["task"]) and args.variant in (None, r["variant"])]
-        print(json.dumps(rows, indent=1) if args.json else _table(rows))
-        if not args.json:
-            print(f"\n{len(rows)} environments")
+        if args.json:
+            print(json.dumps(rows, indent=1))
+            return 0
+        print(_table(rows))
+        print(f"\n{len(rows)} environments. source: paper = the supplementary names this "
+              f"task x variant; paper-variant = its variant, no task named (the tasks are "
+              f"ours); suite = our extension. inert: exact (provably no effect) or measured "
+              f"(python -m ood_suite.inertness); inert envs stay out of the OOD aggregates.")
+        print("\nSettings:")
+        for what, src, note in catalog.SETTINGS:
+            print(f"  [{src}] {what} ({note})")
         return 0
 
     import gymnasium as gym

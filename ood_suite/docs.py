@@ -48,6 +48,9 @@ def variants_table() -> str:
     return "\n".join(rows)
 
 
+_SOURCE_MARK = {"paper": "P", "paper-variant": "V", "suite": "S"}
+
+
 def matrix_table() -> str:
     variants = list(catalog.VARIANTS)
     rows = ["| task | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
@@ -55,15 +58,31 @@ def matrix_table() -> str:
     for task in catalog.TASKS:
         cells = []
         for v in variants:
-            entry = catalog.Entry(task, v)
-            cells.append(("inert" if entry.inert else "✓") if entry.env_id in ids else "—")
+            e = catalog.Entry(task, v)
+            if e.env_id not in ids:
+                cells.append("—")
+                continue
+            kind = {"exact": ", inert", "measured": ", ≈inert", None: ""}[e.inert_kind]
+            cells.append(_SOURCE_MARK[e.source] + kind)
         rows.append(f"| {task} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
 
 def inert_table() -> str:
-    rows = ["| ID | why the shift changes nothing |", "|---|---|"]
-    rows += [f"| `{e.env_id}` | {e.inert} |" for e in catalog.ENTRIES if e.inert]
+    rows = ["| ID | kind | why the shift changes (practically) nothing |", "|---|---|---|"]
+    rows += [f"| `{e.env_id}` | {e.inert_kind} | {e.inert} |"
+             for e in catalog.ENTRIES if e.inert]
+    return "\n".join(rows)
+
+
+def paper_table() -> str:
+    rows = ["| ID | where the supplementary names it |", "|---|---|"]
+    rows += [f"| `{e.env_id}` | {catalog.source(e.task, e.variant)[1]} |"
+             for e in catalog.ENTRIES if e.source == "paper" and e.variant != "Train"]
+    rows += ["", "| variant | the supplementary defines it, names no task |", "|---|---|"]
+    rows += [f"| {v} | {ref} |" for v, ref in catalog.PAPER_VARIANTS_WITHOUT_TASKS.items()]
+    rows += ["", "| setting | source | note |", "|---|---|---|"]
+    rows += [f"| {what} | {src} | {note} |" for what, src, note in catalog.SETTINGS]
     return "\n".join(rows)
 
 
@@ -84,10 +103,16 @@ def catalog_block() -> str:
         BEGIN,
         f"### Tasks\n\n{tasks_table()}",
         f"### Variants\n\n{variants_table()}",
-        f"### Which IDs exist ({n} in all)\n\n`✓` registered, `inert` registered but the "
-        f"shift provably changes nothing on that task (a test checks it), `—` not "
+        f"### Which IDs exist ({n} in all)\n\nA registered ID is marked by its source: `P` "
+        f"the supplementary names this task × variant, `V` the variant is the "
+        f"supplementary's but it names no task for it (the tasks are ours), `S` our "
+        f"extension (the supplementary names the variant on other tasks only). `inert`: the "
+        f"shift provably changes nothing on that task (a test checks it); `≈inert`: it acts, "
+        f"but its measured effect is below the tolerance of `python -m ood_suite.inertness`. "
+        f"Inert envs are registered but kept out of the OOD aggregates. `—` not "
         f"registered.\n\n{matrix_table()}",
         f"### Inert shifts\n\n{inert_table()}",
+        f"### What is the paper's and what is the suite's\n\n{paper_table()}",
         f"### Distribution-extrapolation ranges\n\n{dist_table()}",
         END])
 

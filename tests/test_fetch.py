@@ -77,17 +77,18 @@ def test_state_layout_reward_success_and_50_step_episodes(push_state):
         mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_SITE, "object0")])
     assert info["is_success"] == 0.0
     rng = np.random.default_rng(0)
-    for t in range(1, 51):
+    for t in range(1, 50):
         state, reward, terminated, truncated, info = env.step(
             rng.uniform(-1, 1, 4).astype(np.float32))
         dist = np.linalg.norm(state[3:6] - state[-3:])
         assert reward == pytest.approx(-dist, abs=1e-12)
         assert info["is_success"] == float(dist < 0.05)
-        assert not terminated and truncated == (t == 50)
-    # the reward and success follow our goal: put it on the block
+        assert not terminated and not truncated
+    # the reward and success follow our goal: put it on the block (the 50th, last step)
     env.set_goal(env.data.xpos[env._object0].copy())
-    _, reward, _, _, info = env.step(np.zeros(4, np.float32))
+    _, reward, terminated, truncated, info = env.step(np.zeros(4, np.float32))
     assert reward > -0.01 and info["is_success"] == 1.0
+    assert not terminated and truncated
 
 
 def test_reach_state_is_13_and_action_repeat_other_than_1_is_refused():

@@ -202,3 +202,85 @@ def test_paper_camera_refuses_an_elevation_and_unknown_settings():
         gym.make("OOD/WalkerWalk-Train-v0", camera="paper", elevation=20)
     with pytest.raises(ValueError, match="camera='side'; valid: 'task', 'paper'"):
         gym.make("OOD/WalkerWalk-Train-v0", camera="side")
+
+
+# ---- an env-only install: no torch ----------------------------------------------------------
+def test_the_core_install_has_no_torch_and_the_agents_extra_has_it():
+    import tomllib
+    from pathlib import Path
+    meta = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]
+    names = {d.split("=")[0].split(">")[0].split("<")[0].strip() for d in meta["dependencies"]}
+    assert not names & {"torch", "kornia", "tensorboard"}
+    assert any(d.startswith("torch") for d in meta["optional-dependencies"]["agents"])
+
+
+def test_import_and_make_work_with_torch_absent():
+    code = textwrap.dedent("""
+        import sys
+        class NoTorch:   # an install without torch: importing it fails as it would there
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in ("torch", "kornia", "tensorboard"):
+                    raise ModuleNotFoundError(f"No module named {name!r}")
+        sys.meta_path.insert(0, NoTorch())
+        import gymnasium as gym
+        import ood_suite, ood_suite.evaluator
+        for env_id in ("OOD/ReacherHard-UnseenView-v0", "OOD/FetchPush-Train-v0"):
+            env = gym.make(env_id)
+            obs, info = env.reset(seed=0)
+            env.step(env.action_space.sample())
+            env.close()
+        print(obs.shape, "torch" in sys.modules)
+    """)
+    out = _run(code)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "(64, 64, 3) False"
+
+
+# ---- inert shifts: the catalog's labels agree with the measurement -----------------------------
+def test_measured_inert_labels_agree_with_the_measurement():
+    from ood_suite import inertness
+    labelled = sorted(catalog.PRACTICALLY_INERT)
+    assert labelled, "no measured-inert env: the FetchReach-UnseenGravity finding is lost"
+    for env_id in labelled:
+        effect = inertness.measure(env_id, seeds=(0,))
+        assert inertness.is_inert(effect), (env_id, effect)
+        assert effect["state"] > 0.0   # it acts, just below the tolerance (not exact)
+
+
+@pytest.mark.parametrize("env_id", ["OOD/FetchReach-UnseenFriction-v0",
+                                    "OOD/FetchPush-UnseenGravity-v0",
+                                    "OOD/FetchSlide-HeavyBlock-v0"])
+def test_acting_fetch_shifts_are_measured_as_acting(env_id):
+    from ood_suite import inertness
+    assert catalog.entry(env_id).inert is None
+    assert not inertness.is_inert(inertness.measure(env_id, seeds=(0,)))
+
+
+def test_inert_envs_are_kept_out_of_the_table2_aggregates():
+    from leaderboard import table2
+    envs = table2.ood_envs(["ReacherHard", "FetchReach"])
+    inert = [e for e in envs if catalog.entry(e).inert]
+    assert "OOD/ReacherHard-UnseenGravity-v0" in inert
+    assert "OOD/FetchReach-UnseenGravity-v0" in inert
+
+
+# ---- the faster state path computes exactly what the old one did ------------------------------
+@pytest.mark.parametrize("task", list(catalog.DMC_TASKS))
+def test_dmc_state_and_action_mapping_are_bit_identical_to_the_plain_formulas(task):
+    env = gym.make(f"OOD/{task}-Train-v0", obs_mode="state").unwrapped
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        state, *_ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        obs = env._dm.task.get_observation(env._physics)   # what the old code recomputed
+        ref = np.concatenate([np.asarray(obs[k], np.float64).ravel() for k in obs])
+        assert state.tobytes() == ref.tobytes()
+    acts = np.concatenate([rng.uniform(-1, 1, (200, *env.action_space.shape)),
+                           rng.normal(0, 1e-30, (20, *env.action_space.shape)),
+                           np.ones((1, *env.action_space.shape)),
+                           -np.ones((1, *env.action_space.shape))]).astype(np.float32)
+    env.reset(seed=1)
+    for a in acts:   # the command the actuators got is the old numpy formula's, bit for bit
+        env.step(a)
+        old = env._act_low + (a.astype(np.float64) + 1.0) * 0.5 * env._act_span
+        assert env.data.ctrl.tobytes() == old.tobytes()

@@ -9,6 +9,7 @@ one seeded ``np.random.Generator`` per env, the episode context, action checks a
 from __future__ import annotations
 
 import atexit
+import math
 import os
 import weakref
 from typing import Any
@@ -233,8 +234,11 @@ class OODEnv(gym.Env):
         a = np.asarray(action, dtype=np.float32)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action has shape {a.shape}; expected {self.action_space.shape}")
-        lo, hi = a.min(), a.max()   # NaN propagates into both; two reductions, no temporaries
-        if not (np.isfinite(lo) and np.isfinite(hi)):
+        # Python's min/max over a handful of floats is several times faster than numpy's
+        # reductions on a tiny array (this runs every step); NaN fails both comparisons.
+        values = a.tolist()
+        lo, hi = min(values), max(values)
+        if not (math.isfinite(lo) and math.isfinite(hi)) or any(v != v for v in values):
             raise ValueError(f"action contains NaN or inf: {a}")
         # Out-of-range actions are clipped, as the actuators would saturate anyway.
         return a if -1.0 <= lo and hi <= 1.0 else np.clip(a, -1.0, 1.0)

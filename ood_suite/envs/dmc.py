@@ -47,10 +47,17 @@ class DMCEnv(OODEnv):
         # Agents act in [-1, 1]; quadruped's actuators have other ranges: map linearly.
         self._act_low = aspec.minimum.astype(np.float64)
         self._act_span = (aspec.maximum - aspec.minimum).astype(np.float64)
+        self._act_map = list(zip(self._act_low.tolist(), self._act_span.tolist()))
         self.camera_id = spec.camera
         self._torso = (mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, spec.torso)
                        if spec.torso else None)
-        self._obs_keys = list(self._dm.observation_spec())
+        # where each observation entry goes in the flat state vector (filled, not concatenated)
+        self._obs_slices, start = [], 0
+        for key, spec in self._dm.observation_spec().items():
+            n = int(np.prod(spec.shape))
+            self._obs_slices.append((key, slice(start, start + n), len(spec.shape) > 1))
+            start += n
+        self._state_len = start
 
     @property
     def model(self) -> mujoco.MjModel:
@@ -96,7 +103,11 @@ class DMCEnv(OODEnv):
 
     def _step_sim(self, action: np.ndarray):
         reward = 0.0
-        command = self._act_low + (action.astype(np.float64) + 1.0) * 0.5 * self._act_span
+        # low + (a + 1) * 0.5 * span, elementwise in Python floats: the same IEEE double
+        # operations in the same order as numpy's (bit-identical, tested), without the
+        # per-call cost of five ufuncs on a tiny array
+        command = np.array([low + (a + 1.0) * 0.5 * span
+                            for a, (low, span) in zip(action.tolist(), self._act_map)])
         for _ in range(self.action_repeat):
             self._timestep = self._dm.step(command)
             reward += self._timestep.reward or 0.0
@@ -122,7 +133,10 @@ class DMCEnv(OODEnv):
     def _state(self) -> np.ndarray:
         # the observation dm_control computed in its own reset / step (not a second time)
         obs = self._timestep.observation
-        return np.concatenate([np.asarray(obs[k], np.float64).ravel() for k in self._obs_keys])
+        state = np.empty(self._state_len)
+        for key, where, multi_dim in self._obs_slices:
+            state[where] = obs[key].reshape(-1) if multi_dim else obs[key]
+        return state
 
     # ---- pickle: what an episode changes beyond the context (see OODEnv.__reduce__) ----
     # model fields a task's episode start writes: Reacher's target (geom_pos, geom_size),
