@@ -202,7 +202,12 @@ SETTINGS: tuple[tuple[str, str, str], ...] = (
 # Shifts that act on the model but, measured by `python -m ood_suite.inertness` (states,
 # rewards and first frames of fixed action sequences against Train, the same seeds), stay
 # below its tolerance: registered, labelled, and kept out of the OOD aggregates.
-PRACTICALLY_INERT: dict[str, str] = {}
+PRACTICALLY_INERT: dict[str, str] = {
+    "OOD/FetchReach-UnseenGravity-v0":
+        "the gripper is a mocap body (gravity does not move it) and there is no block: "
+        "measured over 3 seeds x (random, scripted reach), the state moves by 2.3 mm at most "
+        "and the reward by 2.3e-3 m (tolerance 1e-2)",
+}
 
 
 @dataclass(frozen=True)

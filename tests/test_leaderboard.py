@@ -241,14 +241,20 @@ def test_every_table_renders_from_the_fixture_store(rendered):
 
 
 def test_table2_aggregates_a_known_iqm_and_a_separated_probability(rendered):
-    """The oracle's normalised scores (fixture): 0.6 / 0.7 on the 3 ReacherHard envs used,
-    0.9 / 1.0 on the 4 FetchReach ones. Sorted, the 14 scores are 0.6 x3, 0.7 x3, 0.9 x4,
-    1.0 x4; the IQM drops the 3 lowest and the 3 highest (25 % of 14, rounded down) and
-    averages 0.7 x3, 0.9 x4, 1.0 x1: 6.7 / 8 = 0.8375 (the mean would be 11.5 / 14)."""
+    """The oracle's normalised scores (fixture): 0.6 / 0.7 on the 1 ReacherHard env used,
+    0.9 / 1.0 on the 3 FetchReach ones (the inert envs — ReacherHard gravity and friction,
+    FetchReach gravity — are left out). Sorted, the 8 scores are 0.6, 0.7, 0.9 x3, 1.0 x3;
+    the IQM drops the 2 lowest and the 2 highest (25 % of 8) and averages 0.9 x3, 1.0 x1:
+    3.7 / 4 = 0.925 (the mean would be 7.0 / 8)."""
     out = rendered["table2"][0]
     s = out.summary
-    assert len(s["tasks_used"]) == 7
-    assert s["iqm"]["Oracle"]["mean"] == pytest.approx(0.8375)
+    assert len(s["tasks_used"]) == 4
+    assert s["inert_envs"] == ["OOD/ReacherHard-UnseenGravity-v0",
+                               "OOD/ReacherHard-UnseenFriction-v0",
+                               "OOD/FetchReach-UnseenGravity-v0"]
+    assert not set(s["inert_envs"]) & set(s["tasks_used"])
+    assert "Inert shifts, in the table but not in the aggregates (3;" in out.markdown
+    assert s["iqm"]["Oracle"]["mean"] == pytest.approx(0.925)
     assert f"| Oracle | {s['iqm']['Oracle']['mean']:.3f} [" in out.markdown
     # every oracle run beats every run of the others on every env: P = 1, interval [1, 1]
     for other in ("DreamSAC", "DreamerV3+RND"):
@@ -256,9 +262,9 @@ def test_table2_aggregates_a_known_iqm_and_a_separated_probability(rendered):
         assert s["poi"][f"{other},Oracle"]["mean"] == 0.0
     assert "| Oracle > DreamSAC | 1.000 [1.000, 1.000] (n=2) |" in out.markdown
     assert "| DreamSAC > Oracle | 0.000 [0.000, 0.000] (n=2) |" in out.markdown
-    # DreamSAC vs DreamerV3+RND: 1 on the 3 DMC envs (300 / 400 vs 100 / 200), 1/2 on the
-    # 4 Fetch envs (both 0.25 / 0.75: one win, one loss, two ties)
-    assert s["poi"]["DreamSAC,DreamerV3+RND"]["mean"] == pytest.approx(5 / 7)
+    # DreamSAC vs DreamerV3+RND: 1 on the DMC env (300 / 400 vs 100 / 200), 1/2 on the
+    # 3 Fetch envs (both 0.25 / 0.75: one win, one loss, two ties)
+    assert s["poi"]["DreamSAC,DreamerV3+RND"]["mean"] == pytest.approx(2.5 / 4)
 
 
 def test_table9_grid_line_names_each_configuration_once(rendered):
@@ -279,7 +285,7 @@ def test_missing_results_show_as_missing_never_zero(fixture, rendered):
     assert not re.search(r"(^|\s)0(\.0+)?(\s|$)", oracle_ours)
     # the env with a missing oracle is left out of the aggregates, and said to be
     assert "OOD/ReacherHard-UnseenGoal-v0" not in out.summary["tasks_used"]
-    assert "Envs used (7 of 8" in out.markdown
+    assert "Envs used (4 of 5" in out.markdown
     t5 = rendered["table5"][0]
     line = next(l for l in t5.markdown.splitlines() if l.startswith("| tau=0.5"))
     assert "— missing (2 of 2 seeds failed: RuntimeError: boom)" in line

@@ -284,3 +284,23 @@ def test_dmc_state_and_action_mapping_are_bit_identical_to_the_plain_formulas(ta
         env.step(a)
         old = env._act_low + (a.astype(np.float64) + 1.0) * 0.5 * env._act_span
         assert env.data.ctrl.tobytes() == old.tobytes()
+
+
+# ---- what is the paper's and what is the suite's ---------------------------------------------
+def test_list_marks_the_papers_pairs_and_the_suites_extensions(capsys):
+    import json
+    from ood_suite.cli import main
+    assert main(["list", "--json"]) == 0
+    rows = {r["id"]: r for r in json.loads(capsys.readouterr().out)}
+    assert rows["OOD/ReacherHard-UnseenView-v0"]["source"] == "paper"
+    assert rows["OOD/FetchPush-UnseenView-v0"]["source"] == "paper"
+    assert rows["OOD/WalkerWalk-UnseenGravity-v0"]["source"] == "paper"
+    assert rows["OOD/WalkerRun-UnseenView-v0"]["source"] == "suite"
+    assert rows["OOD/HopperHop-UnseenGravity-v0"]["source"] == "suite"
+    assert rows["OOD/FetchSlide-HeavyBlock-v0"]["source"] == "paper-variant"
+    assert rows["OOD/FetchReach-UnseenGravity-v0"]["inert_kind"] == "measured"
+    assert sum(r["source"] == "suite" for r in rows.values()) == 21   # View 10, Gravity 11
+    assert main(["list"]) == 0
+    table = capsys.readouterr().out
+    assert "[suite] n_objects=2" in table and "[suite] Dist range x[0.5, 2]" in table
+    assert "[suite] FetchPush, FetchSlide Train goals in the inner-50 % annulus" in table
