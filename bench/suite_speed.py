@@ -117,11 +117,13 @@ def main() -> None:
     ap.add_argument("--state-steps", type=int, default=3000,
                     help="agent steps per state-mode run (cheap: no rendering)")
     ap.add_argument("--no-async", action="store_true", help="skip the AsyncVectorEnv runs")
+    ap.add_argument("--no-pixels", action="store_true", help="skip the pixel runs")
+    ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     args = ap.parse_args()
     global clock
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
     results: dict = {"steps": args.steps, "reps": args.reps, "clock": args.clock, "tasks": {}}
-    for task in TASKS:
+    for task in ([] if args.no_pixels else args.tasks):
         runs = {"raw_render": [], "raw_camera": [], "suite": []}
         for _ in range(args.reps):
             runs["raw_render"].append(raw_loop(task, args.steps, persistent=False))
@@ -137,7 +139,7 @@ def main() -> None:
               f"overhead {med['overhead_vs_best_raw_pct']:+.1f} %  suite/raw "
               f"{med['suite_over_best_raw']:.3f}", flush=True)
     results["state"] = {}
-    for task in TASKS:
+    for task in args.tasks:
         runs = {"raw": [], "suite": []}
         for _ in range(args.reps):
             runs["raw"].append(raw_state_loop(task, args.state_steps))

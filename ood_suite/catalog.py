@@ -127,8 +127,8 @@ VARIANTS: dict[str, Variant] = {
     "UnseenFriction": Variant(
         "friction", {"friction_scale": 2.0}, None, "sliding friction of every geom x2",
         fields="geom_friction[:, 0]",
-        # not FetchReach: its goals reach 1.5 cm below the table top, so the gripper
-        # does touch the table
+        # not FetchReach here: its goals reach 1.5 cm below the table top, so the gripper
+        # can touch the table (measured practically inert: PRACTICALLY_INERT)
         inert={"ReacherHard": _NO_CONTACT, "AcrobotSwingup": _NO_CONTACT}),
     "HeavyBlock": Variant(
         "block_mass", {"block_mass": 10.0}, ("FetchPush", "FetchSlide"),
@@ -207,6 +207,10 @@ PRACTICALLY_INERT: dict[str, str] = {
         "the gripper is a mocap body (gravity does not move it) and there is no block: "
         "measured over 3 seeds x (random, scripted reach), the state moves by 2.3 mm at most "
         "and the reward by 2.3e-3 m (tolerance 1e-2)",
+    "OOD/FetchReach-UnseenFriction-v0":
+        "the gripper touches the table only for the goals below its top (down to 1.5 cm): "
+        "measured over 3 seeds x (random, scripted reach), the state moves by 0.63 mm at "
+        "most and the reward by 3.7e-4 m (tolerance 1e-2)",
 }
 
 

@@ -242,19 +242,20 @@ def test_every_table_renders_from_the_fixture_store(rendered):
 
 def test_table2_aggregates_a_known_iqm_and_a_separated_probability(rendered):
     """The oracle's normalised scores (fixture): 0.6 / 0.7 on the 1 ReacherHard env used,
-    0.9 / 1.0 on the 3 FetchReach ones (the inert envs — ReacherHard gravity and friction,
-    FetchReach gravity — are left out). Sorted, the 8 scores are 0.6, 0.7, 0.9 x3, 1.0 x3;
-    the IQM drops the 2 lowest and the 2 highest (25 % of 8) and averages 0.9 x3, 1.0 x1:
-    3.7 / 4 = 0.925 (the mean would be 7.0 / 8)."""
+    0.9 / 1.0 on the 2 FetchReach ones (the inert envs — gravity and friction of both tasks
+    — are left out). Sorted, the 6 scores are 0.6, 0.7, 0.9 x2, 1.0 x2; the IQM drops the
+    lowest and the highest (25 % of 6, rounded down) and averages 0.7, 0.9 x2, 1.0:
+    3.5 / 4 = 0.875 (the mean would be 5.1 / 6)."""
     out = rendered["table2"][0]
     s = out.summary
-    assert len(s["tasks_used"]) == 4
+    assert len(s["tasks_used"]) == 3
     assert s["inert_envs"] == ["OOD/ReacherHard-UnseenGravity-v0",
                                "OOD/ReacherHard-UnseenFriction-v0",
-                               "OOD/FetchReach-UnseenGravity-v0"]
+                               "OOD/FetchReach-UnseenGravity-v0",
+                               "OOD/FetchReach-UnseenFriction-v0"]
     assert not set(s["inert_envs"]) & set(s["tasks_used"])
-    assert "Inert shifts, in the table but not in the aggregates (3;" in out.markdown
-    assert s["iqm"]["Oracle"]["mean"] == pytest.approx(0.925)
+    assert "Inert shifts, in the table but not in the aggregates (4;" in out.markdown
+    assert s["iqm"]["Oracle"]["mean"] == pytest.approx(0.875)
     assert f"| Oracle | {s['iqm']['Oracle']['mean']:.3f} [" in out.markdown
     # every oracle run beats every run of the others on every env: P = 1, interval [1, 1]
     for other in ("DreamSAC", "DreamerV3+RND"):
@@ -263,8 +264,8 @@ def test_table2_aggregates_a_known_iqm_and_a_separated_probability(rendered):
     assert "| Oracle > DreamSAC | 1.000 [1.000, 1.000] (n=2) |" in out.markdown
     assert "| DreamSAC > Oracle | 0.000 [0.000, 0.000] (n=2) |" in out.markdown
     # DreamSAC vs DreamerV3+RND: 1 on the DMC env (300 / 400 vs 100 / 200), 1/2 on the
-    # 3 Fetch envs (both 0.25 / 0.75: one win, one loss, two ties)
-    assert s["poi"]["DreamSAC,DreamerV3+RND"]["mean"] == pytest.approx(2.5 / 4)
+    # 2 Fetch envs (both 0.25 / 0.75: one win, one loss, two ties)
+    assert s["poi"]["DreamSAC,DreamerV3+RND"]["mean"] == pytest.approx(2 / 3)
 
 
 def test_table9_grid_line_names_each_configuration_once(rendered):
@@ -285,7 +286,7 @@ def test_missing_results_show_as_missing_never_zero(fixture, rendered):
     assert not re.search(r"(^|\s)0(\.0+)?(\s|$)", oracle_ours)
     # the env with a missing oracle is left out of the aggregates, and said to be
     assert "OOD/ReacherHard-UnseenGoal-v0" not in out.summary["tasks_used"]
-    assert "Envs used (4 of 5" in out.markdown
+    assert "Envs used (3 of 4" in out.markdown
     t5 = rendered["table5"][0]
     line = next(l for l in t5.markdown.splitlines() if l.startswith("| tau=0.5"))
     assert "— missing (2 of 2 seeds failed: RuntimeError: boom)" in line

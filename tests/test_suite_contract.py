@@ -247,8 +247,7 @@ def test_measured_inert_labels_agree_with_the_measurement():
         assert effect["state"] > 0.0   # it acts, just below the tolerance (not exact)
 
 
-@pytest.mark.parametrize("env_id", ["OOD/FetchReach-UnseenFriction-v0",
-                                    "OOD/FetchPush-UnseenGravity-v0",
+@pytest.mark.parametrize("env_id", ["OOD/FetchPush-UnseenGravity-v0",
                                     "OOD/FetchSlide-HeavyBlock-v0"])
 def test_acting_fetch_shifts_are_measured_as_acting(env_id):
     from ood_suite import inertness
@@ -262,6 +261,7 @@ def test_inert_envs_are_kept_out_of_the_table2_aggregates():
     inert = [e for e in envs if catalog.entry(e).inert]
     assert "OOD/ReacherHard-UnseenGravity-v0" in inert
     assert "OOD/FetchReach-UnseenGravity-v0" in inert
+    assert "OOD/FetchReach-UnseenFriction-v0" in inert
 
 
 # ---- the faster state path computes exactly what the old one did ------------------------------
