@@ -3,7 +3,8 @@
 Pixels: raw dm_control does the same work per agent step as the wrapper: `action_repeat`
 control steps and one 64x64 render of the same camera. State (`obs_mode="state"`): raw is
 `action_repeat` control steps and the flat float64 vector of the last step's observation
-(`np.concatenate`, what a user of dm_control writes); the suite's ratio to it is reported. Two raw baselines: `physics.render` (what
+(`np.concatenate`, what a user of dm_control writes); raw and suite alternate in chunks of
+100 steps in one process, CPU time pooled (`state_interleaved`), and the ratio is reported. Two raw baselines: `physics.render` (what
 most code calls; it builds a camera per call) and a persistent `Camera` (what the wrapper
 uses). The overhead is reported against the faster one. Runs are interleaved (A B C A B C
 ...) and the median is reported, because this machine is shared and noisy.
@@ -59,21 +60,35 @@ def raw_loop(task: str, steps: int, persistent: bool) -> float:
     return (steps - WARMUP) / (clock() - t0)
 
 
-def raw_state_loop(task: str, steps: int) -> float:
+def state_interleaved(task: str, steps: int, chunk: int = 100) -> dict:
+    """Raw dm_control and the suite in state mode, alternating in chunks of ``chunk`` agent
+    steps in one process (A B A B ...), CPU time pooled per side: a state step is ~0.2-0.6
+    ms, so separate runs seconds apart measured the machine's load more than the wrapper."""
     spec = catalog.TASKS[task]
-    env = suite.load(spec.domain, spec.task, task_kwargs={"random": 0})
-    env.reset()
-    acts = actions(steps, env.action_spec().shape[0])
-    t0 = 0.0
-    for i, a in enumerate(acts):
-        if i == WARMUP:
-            t0 = clock()
-        for _ in range(2):
-            ts = env.step(a)
-        np.concatenate([np.asarray(v, np.float64).ravel() for v in ts.observation.values()])
-        if ts.last():
-            env.reset()
-    return (steps - WARMUP) / (clock() - t0)
+    raw = suite.load(spec.domain, spec.task, task_kwargs={"random": 0})
+    raw.reset()
+    env = gym.make(f"OOD/{task}-Train-v0", obs_mode="state")
+    env.reset(seed=0)
+    acts = actions(steps, env.action_space.shape[0])
+    spent = {"raw": 0.0, "suite": 0.0}
+    for start in range(0, steps, chunk):
+        block = acts[start:start + chunk]
+        t0 = clock()
+        for a in block:
+            for _ in range(2):
+                ts = raw.step(a)
+            np.concatenate([np.asarray(v, np.float64).ravel() for v in ts.observation.values()])
+            if ts.last():
+                raw.reset()
+        t1 = clock()
+        for a in block:
+            _, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                env.reset()
+        spent["raw"] += t1 - t0
+        spent["suite"] += clock() - t1
+    return {"raw": steps / spent["raw"], "suite": steps / spent["suite"],
+            "ratio": spent["raw"] / spent["suite"], "steps": steps, "chunk": chunk}
 
 
 def suite_loop(task: str, steps: int, obs_mode: str = "pixels") -> float:
@@ -140,13 +155,7 @@ def main() -> None:
               f"{med['suite_over_best_raw']:.3f}", flush=True)
     results["state"] = {}
     for task in args.tasks:
-        runs = {"raw": [], "suite": []}
-        for _ in range(args.reps):
-            runs["raw"].append(raw_state_loop(task, args.state_steps))
-            runs["suite"].append(suite_loop(task, args.state_steps, "state"))
-        med = {k: statistics.median(v) for k, v in runs.items()}
-        # the median of the per-rep ratios: each pair ran back to back under the same load
-        med["ratio"] = statistics.median(s / r for s, r in zip(runs["suite"], runs["raw"]))
+        med = state_interleaved(task, args.state_steps * args.reps)
         results["state"][task] = med
         print(f"{task:12s} state: raw {med['raw']:7.1f}  suite {med['suite']:7.1f} agent "
               f"steps/s  suite/raw {med['ratio']:.3f}", flush=True)
