@@ -1,12 +1,16 @@
 """Env speed: the suite's wrapper against raw dm_control, and AsyncVectorEnv 2 vs 1 worker.
 
-Raw dm_control does the same work per agent step as the wrapper: `action_repeat` control
-steps and one 64x64 render of the same camera. Two raw baselines: `physics.render` (what
+Pixels: raw dm_control does the same work per agent step as the wrapper: `action_repeat`
+control steps and one 64x64 render of the same camera. State (`obs_mode="state"`): raw is
+`action_repeat` control steps and the flat float64 vector of the last step's observation
+(`np.concatenate`, what a user of dm_control writes); raw and suite alternate in chunks of
+100 steps in one process, CPU time pooled (`state_interleaved`), and the ratio is reported. Two raw baselines: `physics.render` (what
 most code calls; it builds a camera per call) and a persistent `Camera` (what the wrapper
 uses). The overhead is reported against the faster one. Runs are interleaved (A B C A B C
 ...) and the median is reported, because this machine is shared and noisy.
 
-    MUJOCO_GL=egl python bench/suite_speed.py [--steps 300] [--reps 3] [--json bench/results/suite_speed.json]
+    MUJOCO_GL=egl python bench/suite_speed.py [--steps 300] [--reps 3] [--state-steps 3000]
+        [--no-async] [--json bench/results/suite_speed.json]
 """
 from __future__ import annotations
 
@@ -56,8 +60,39 @@ def raw_loop(task: str, steps: int, persistent: bool) -> float:
     return (steps - WARMUP) / (clock() - t0)
 
 
-def suite_loop(task: str, steps: int) -> float:
-    env = gym.make(f"OOD/{task}-Train-v0")
+def state_interleaved(task: str, steps: int, chunk: int = 100) -> dict:
+    """Raw dm_control and the suite in state mode, alternating in chunks of ``chunk`` agent
+    steps in one process (A B A B ...), CPU time pooled per side: a state step is ~0.2-0.6
+    ms, so separate runs seconds apart measured the machine's load more than the wrapper."""
+    spec = catalog.TASKS[task]
+    raw = suite.load(spec.domain, spec.task, task_kwargs={"random": 0})
+    raw.reset()
+    env = gym.make(f"OOD/{task}-Train-v0", obs_mode="state")
+    env.reset(seed=0)
+    acts = actions(steps, env.action_space.shape[0])
+    spent = {"raw": 0.0, "suite": 0.0}
+    for start in range(0, steps, chunk):
+        block = acts[start:start + chunk]
+        t0 = clock()
+        for a in block:
+            for _ in range(2):
+                ts = raw.step(a)
+            np.concatenate([np.asarray(v, np.float64).ravel() for v in ts.observation.values()])
+            if ts.last():
+                raw.reset()
+        t1 = clock()
+        for a in block:
+            _, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                env.reset()
+        spent["raw"] += t1 - t0
+        spent["suite"] += clock() - t1
+    return {"raw": steps / spent["raw"], "suite": steps / spent["suite"],
+            "ratio": spent["raw"] / spent["suite"], "steps": steps, "chunk": chunk}
+
+
+def suite_loop(task: str, steps: int, obs_mode: str = "pixels") -> float:
+    env = gym.make(f"OOD/{task}-Train-v0", obs_mode=obs_mode)
     env.reset(seed=0)
     acts = actions(steps, env.action_space.shape[0])
     t0 = 0.0
@@ -94,11 +129,16 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--json", default=None)
     ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu")
+    ap.add_argument("--state-steps", type=int, default=3000,
+                    help="agent steps per state-mode run (cheap: no rendering)")
+    ap.add_argument("--no-async", action="store_true", help="skip the AsyncVectorEnv runs")
+    ap.add_argument("--no-pixels", action="store_true", help="skip the pixel runs")
+    ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     args = ap.parse_args()
     global clock
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
     results: dict = {"steps": args.steps, "reps": args.reps, "clock": args.clock, "tasks": {}}
-    for task in TASKS:
+    for task in ([] if args.no_pixels else args.tasks):
         runs = {"raw_render": [], "raw_camera": [], "suite": []}
         for _ in range(args.reps):
             runs["raw_render"].append(raw_loop(task, args.steps, persistent=False))
@@ -107,10 +147,23 @@ def main() -> None:
         med = {k: statistics.median(v) for k, v in runs.items()}
         best_raw = max(med["raw_render"], med["raw_camera"])
         med["overhead_vs_best_raw_pct"] = 100.0 * (best_raw / med["suite"] - 1.0)
+        med["suite_over_best_raw"] = med["suite"] / best_raw
         results["tasks"][task] = med
         print(f"{task:12s} raw(physics.render) {med['raw_render']:6.1f}  raw(Camera) "
               f"{med['raw_camera']:6.1f}  suite {med['suite']:6.1f} agent steps/s  "
-              f"overhead {med['overhead_vs_best_raw_pct']:+.1f} %", flush=True)
+              f"overhead {med['overhead_vs_best_raw_pct']:+.1f} %  suite/raw "
+              f"{med['suite_over_best_raw']:.3f}", flush=True)
+    results["state"] = {}
+    for task in args.tasks:
+        med = state_interleaved(task, args.state_steps * args.reps)
+        results["state"][task] = med
+        print(f"{task:12s} state: raw {med['raw']:7.1f}  suite {med['suite']:7.1f} agent "
+              f"steps/s  suite/raw {med['ratio']:.3f}", flush=True)
+    if args.no_async:
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(results, f, indent=1)
+        return
     one = [vector_loop(1, args.steps) for _ in range(args.reps)]
     two = [vector_loop(2, args.steps) for _ in range(args.reps)]
     results["async"] = {"1_worker": statistics.median(one), "2_workers": statistics.median(two)}
