@@ -126,6 +126,7 @@ def _aggregates(ctx: Context, results, ood: list[str]) -> tuple[list[str], list[
 
 
 def render(ctx: Context, resolved) -> R.TableOutput:
+    from ood_suite import catalog
     all_envs = envs(tasks_of(ctx))
     results = read_all(ctx, resolved)
     ood = [e for e in all_envs if _train_of(e) != e]
@@ -133,7 +134,8 @@ def render(ctx: Context, resolved) -> R.TableOutput:
     absolute, kept = [], []
     for env in all_envs:
         fetch = S.family_of(env) == "fetch"
-        absolute.append([short_env(env) + (" — success rate" if fetch else "")]
+        label = short_env(env) + (" (inert)" if catalog.entry(env).inert else "")
+        absolute.append([label + (" — success rate" if fetch else "")]
                         + [cell_text(results[(env, c)], ctx, 2 if fetch else 1)
                            for c, *_ in COLUMNS])
         if env in ood:
@@ -152,7 +154,12 @@ def render(ctx: Context, resolved) -> R.TableOutput:
           + "#### Score\n\n" + R.markdown_table(headers, absolute)
           + "\n\n#### Retention: score on the shifted env / score on the task's Train env "
             "(per training seed, same agent and protocol; 1 = no gap)\n\n" + R.markdown_table(headers, kept) + "\n\n")
-    agg, figs, summary = _aggregates(ctx, results, ood)
+    inert = [e for e in ood if catalog.entry(e).inert]
+    agg, figs, summary = _aggregates(ctx, results, [e for e in ood if e not in inert])
+    if inert:
+        agg.insert(2, f"- Inert shifts, in the tables but not in the aggregates "
+                      f"(BENCHMARK.md, Inert shifts): {', '.join(map(short_env, inert))}.")
+    summary["inert_envs"] = inert
     md += "\n".join(agg) + "\n"
     labels = [short_env(e) for e in all_envs]
     series = {c: [S.cell_estimate(results[(e, c)].done_values, reps=ctx.reps)

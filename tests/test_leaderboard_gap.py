@@ -116,3 +116,13 @@ def test_a_leaderboard_file_from_before_sections_is_kept(ctx, tmp_path):
     write_leaderboard(str(path), [out], a, SEEDS, [], 1.0, ["gap", "--budget", "cpu"])
     sections = read_sections(str(path))
     assert list(sections) == ["cpu", "smoke"] and "OLD SMOKE CELLS" in sections["smoke"]
+
+
+def test_inert_shifts_are_shown_but_not_aggregated(ctx):
+    import dataclasses
+    reacher = dataclasses.replace(ctx, tasks=["ReacherHard"])
+    out, _ = run_table("gap", reacher, run=False)
+    assert out.summary["inert_envs"] == ["OOD/ReacherHard-UnseenGravity-v0",
+                                         "OOD/ReacherHard-UnseenFriction-v0"]
+    assert "| ReacherHard-UnseenGravity (inert) |" in out.markdown
+    assert "Inert shifts, in the tables but not in the aggregates" in out.markdown
