@@ -48,10 +48,11 @@ from ood_suite.evaluator.agent import (ADAPT_A, ADAPT_B, EVALUATE, PRETRAIN, SCR
 from .behavior import Behavior
 from .config import BUDGETS, resolve_config
 from .rssm import detach_state, flatten_state
+from .runtime import autocast, resolve_device
 from .streams import Imagined, ReplayContext, RewardStream
 from .world_model import WorldModel, preprocess
 
-__all__ = ["DreamerAgent", "DreamerV3", "DreamerV3RND", "DreamerV3ICM", "DreamerV3P2E",
+__all__ = ["DreamerAgent", "host_metrics", "DreamerV3", "DreamerV3RND", "DreamerV3ICM", "DreamerV3P2E",
            "Oracle", "STREAMS", "register_stream"]
 
 
@@ -125,10 +126,9 @@ class DreamerAgent(Agent):
         self.cfg = cfg
         if cfg["threads"]:
             torch.set_num_threads(int(cfg["threads"]))
-        dev = cfg["device"]
-        if dev == "auto":
-            dev = "cuda" if torch.cuda.is_available() else "cpu"
-        self.device = torch.device(dev)
+        self.device = resolve_device(cfg["device"])
+        self.precision = cfg["precision"]
+        autocast(self.device, self.precision)     # an unknown precision fails here, not later
         self.image_shape = _image_shape(observation_space)
         if not isinstance(action_space, gym.spaces.Box):
             raise ValueError(f"{type(self).__name__} supports continuous (Box) actions only")
@@ -261,9 +261,16 @@ class DreamerAgent(Agent):
 
     # -- learning ----------------------------------------------------------------------
     def train(self, batch: Mapping[str, np.ndarray]) -> dict[str, float]:
+        """One update. Its metrics stay on the device until the update is done: one host
+        synchronisation per call (:func:`host_metrics`), none inside the update."""
         phase = self.phase or SCRATCH
         if phase == EVALUATE:
             return {}
+        with autocast(self.device, self.precision):
+            metrics = self._update(batch, phase)
+        return host_metrics(metrics)
+
+    def _update(self, batch: Mapping[str, np.ndarray], phase: str) -> dict[str, Any]:
         data = preprocess(batch, self.device)
         needs_reward = phase in (ADAPT_A, ADAPT_B, SCRATCH)
         if needs_reward and "reward" not in data:
@@ -271,7 +278,7 @@ class DreamerAgent(Agent):
                              "but the batch has no 'reward'")
         if phase == PRETRAIN:
             data.pop("reward", None)      # reward-free, whatever the batch carries
-        metrics: dict[str, float] = {}
+        metrics: dict[str, Any] = {}
         with record_function("dreamer/world_model"):
             post = self._train_world_model(data, phase, metrics)
         post = detach_state(post)
@@ -297,7 +304,7 @@ class DreamerAgent(Agent):
             feat = self.wm.dynamics.feat(post)
             loss = self.wm.reward_loss(feat, data["reward"]).mean()
             params = self.wm.param_groups()["reward"]
-            metrics["reward_loss"] = loss.item()
+            metrics["reward_loss"] = loss.detach()
         else:
             embed = None
             if phase == ADAPT_B:
@@ -308,7 +315,7 @@ class DreamerAgent(Agent):
             params = [p for p in self.wm.parameters() if p.requires_grad]
         self.wm_opt.zero_grad(set_to_none=True)
         loss.backward()
-        metrics["model_grad_norm"] = float(nn.utils.clip_grad_norm_(params, clip))
+        metrics["model_grad_norm"] = nn.utils.clip_grad_norm_(params, clip)
         self.wm_opt.step()
         return post
 
@@ -379,14 +386,35 @@ class DreamerAgent(Agent):
         self._apply_freezing()
         # after freezing (which rewrites the lr of the groups) restore the optimiser
         self.wm_opt.load_state_dict(state["wm_opt"])
-        self.generator.set_state(state["generator"])
+        self.generator.set_state(state["generator"].cpu())
 
     def save(self, path: str) -> None:
         torch.save(self.state_dict(), path)
 
     def load(self, path: str) -> None:
-        state = torch.load(path, map_location=self.device, weights_only=False)
+        # on the CPU: modules and optimisers copy their tensors to the device themselves,
+        # and a generator's state must stay a CPU byte tensor. weights_only: a checkpoint
+        # is data (tensors, numbers, strings), never code run by whoever loads it.
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:
+            why = " ".join(str(e).split())[:300]
+            raise ValueError(f"{path}: not a loadable {type(self).__name__} checkpoint "
+                             f"({type(e).__name__}: {why})") from None
         self.load_state_dict(state)
+
+
+def host_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
+    """Metrics (tensors or numbers) → floats, with one device-to-host copy for all.
+
+    Each tensor goes through float64, so a value is exactly what ``float(t)`` gives."""
+    keys = [k for k, v in metrics.items() if isinstance(v, torch.Tensor)]
+    out = {k: float(v) for k, v in metrics.items() if k not in keys}
+    if keys:
+        values = torch.stack([metrics[k].detach().reshape(()).to(torch.float64)
+                              for k in keys]).tolist()
+        out.update(zip(keys, values))
+    return {k: out[k] for k in metrics}
 
 
 class DreamerV3(DreamerAgent):

@@ -59,11 +59,14 @@ class ReturnNormalizer(nn.Module):
         self.decay, self.floor, self.q = decay, floor, (lo, hi)
         self.register_buffer("low", torch.zeros(()))
         self.register_buffer("high", torch.zeros(()))
+        # the quantile levels live on the module's device (not in checkpoints): a tensor
+        # built from a list at every update would be a host-to-device copy
+        self.register_buffer("levels", torch.tensor(self.q), persistent=False)
 
     @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
         flat = x.detach().flatten().to(torch.float32)
-        q = torch.quantile(flat, torch.tensor(self.q, dtype=flat.dtype, device=flat.device))
+        q = torch.quantile(flat, self.levels.to(flat.dtype))
         self.low.mul_(self.decay).add_((1 - self.decay) * q[0])
         self.high.mul_(self.decay).add_((1 - self.decay) * q[1])
 
@@ -155,7 +158,7 @@ class Behavior(nn.Module):
     def update(self, wm, start: dict, start_cont: torch.Tensor,
                rewards: Mapping[str, RewardFn], weights: Mapping[str, float],
                make_traj: Callable | None = None,
-               actor_reg: Callable | None = None) -> dict[str, float]:
+               actor_reg: Callable | None = None) -> dict[str, torch.Tensor]:
         """One actor and critic update from the (detached) start states ``[N, ...]``.
 
         ``rewards[k](traj) -> [H, N]`` for every stream k with ``weights[k] > 0``;
@@ -185,7 +188,8 @@ class Behavior(nn.Module):
         w = weight[:-1]
         adv = 0.0
         critic_loss = 0.0
-        metrics: dict[str, float] = {}
+        # metrics as device tensors (the agent converts them once, after the update)
+        metrics: dict[str, torch.Tensor] = {}
         with record_function("behavior/returns"):
             for k in active:
                 critic = self.critics[k]
@@ -206,17 +210,17 @@ class Behavior(nn.Module):
                 critic_loss = critic_loss + (loss * w).mean()
                 # reported per unit of weight: the weights grow as the continue head
                 # learns, which would make the raw weighted mean rise on its own
-                metrics[f"{k}_critic_loss"] = float((loss * w).detach().sum() / w.sum().clamp(min=1e-8))
-                metrics[f"{k}_reward"] = rew.mean().item()
-                metrics[f"{k}_return"] = ret.mean().item()
-                metrics[f"{k}_scale"] = float(scale)
+                metrics[f"{k}_critic_loss"] = (loss * w).detach().sum() / w.sum().clamp(min=1e-8)
+                metrics[f"{k}_reward"] = rew.detach().mean()
+                metrics[f"{k}_return"] = ret.detach().mean()
+                metrics[f"{k}_scale"] = scale
         ent = traj["entropy"][:-1]
         actor_loss = -((adv + cfg["actent"] * ent) * w).mean()
         if actor_reg is not None:
             reg = actor_reg(traj_obj)
             if reg is not None:
                 actor_loss = actor_loss + reg
-                metrics["actor_reg"] = float(reg.detach())
+                metrics["actor_reg"] = reg.detach()
         actor_params = list(self.actor.parameters())
         critic_params = [p for k in active for p in self.critics[k].net.parameters()]
         self.actor_opt.zero_grad(set_to_none=True)
@@ -224,15 +228,19 @@ class Behavior(nn.Module):
         with record_function("behavior/backward"):
             actor_loss.backward(inputs=actor_params, retain_graph=True)
             critic_loss.backward(inputs=critic_params)
-        metrics["actor_grad_norm"] = float(nn.utils.clip_grad_norm_(actor_params, cfg["grad_clip"]))
+        metrics["actor_grad_norm"] = nn.utils.clip_grad_norm_(actor_params, cfg["grad_clip"])
         for k in active:   # each critic is clipped on its own
             norm = nn.utils.clip_grad_norm_(list(self.critics[k].net.parameters()), cfg["grad_clip"])
-            metrics[f"{k}_critic_grad_norm"] = float(norm)
+            metrics[f"{k}_critic_grad_norm"] = norm
         self.actor_opt.step()
         self.critic_opt.step()
         for k in active:
             self.critics[k].update_slow(cfg["slow_critic_fraction"])
-        metrics["actor_loss"] = actor_loss.item()
-        metrics["critic_loss"] = sum(metrics[f"{k}_critic_loss"] for k in active)
-        metrics["actor_entropy"] = ent.mean().item()
+        metrics["actor_loss"] = actor_loss.detach()
+        # summed in float64, one stream after the other: the sum of the streams' floats
+        total = metrics[f"{active[0]}_critic_loss"].double()
+        for k in active[1:]:
+            total = total + metrics[f"{k}_critic_loss"].double()
+        metrics["critic_loss"] = total
+        metrics["actor_entropy"] = ent.detach().mean()
         return metrics

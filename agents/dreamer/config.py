@@ -70,7 +70,13 @@ DEFAULTS: dict[str, Any] = {
     # --- Plan2Explore: batched ensemble predicting the next stochastic state ---
     "p2e_members": 5, "p2e_units": 256, "p2e_layers": 2, "p2e_lr": 1e-4, "p2e_scale": 1.0,
     # --- runtime ---
-    "device": "cpu", "threads": None,
+    # "auto": CUDA when torch sees a GPU, else the CPU; or "cpu", "cuda", "cuda:N".
+    # Not part of a job's key (ood_suite.evaluator.protocols.hashed_config).
+    "device": "auto", "threads": None,
+    # "fp32", or "bf16": autocast of the networks' matmuls and convolutions to bfloat16
+    # (losses, distributions, normalisers, optimisers stay fp32). TF32 matmuls on CUDA
+    # either way.
+    "precision": "fp32",
 }
 
 PRESETS: dict[str, dict[str, Any]] = {

@@ -10,8 +10,10 @@ RSSM without touching the world model, the behaviour learner or the exploration 
 
 - ``feat_dim``; ``feat(state) -> [..., feat_dim]`` — features every head reads;
 - ``initial(batch) -> state`` — the (learned) state of a fresh episode;
-- ``observe(embed [B,T,E], prev_action [B,T,A], is_first [B,T], state|None)
-  -> (post, prior)`` — posterior and prior states ``[B, T, ...]``;
+- ``observe(embed [B,T,E], prev_action [B,T,A], is_first [B,T], state|None,
+  first_steps=None) -> (post, prior)`` — posterior and prior states ``[B, T, ...]``;
+  ``first_steps`` (T bools, known on the host: does any row start an episode at step t?)
+  lets the model skip the reset of a step with none, without asking the device;
 - ``obs_step(state, prev_action, embed, is_first, sample=True) -> post`` — one filtering
   step (acting; ``sample=False`` takes the posterior's mode, for deterministic evaluation);
 - ``img_step(state, action) -> prior`` — one prior step (used by imagination; a model
@@ -128,15 +130,17 @@ class RSSM(nn.Module):
         return self._posterior(deter, self.obs_embed(embed), sample)
 
     def observe(self, embed: torch.Tensor, prev_action: torch.Tensor,
-                is_first: torch.Tensor, state: State | None = None
-                ) -> tuple[State, State]:
+                is_first: torch.Tensor, state: State | None = None,
+                first_steps: list[bool] | None = None) -> tuple[State, State]:
         b, t = embed.shape[:2]
         if state is None:
             state = self.initial(b)
+        if first_steps is None:      # one device sync for the sequence, not one per step
+            first_steps = is_first.any(0).tolist()
         embed_proj = self.obs_embed(embed)            # [B, T, H], all steps at once
         posts = []
         for i in range(t):
-            state, act = self._reset(state, prev_action[:, i], is_first[:, i])
+            state, act = self._reset(state, prev_action[:, i], is_first[:, i], first_steps[i])
             deter = self._gru_step(state, act)
             state = self._posterior(deter, embed_proj[:, i])
             posts.append(state)
@@ -148,9 +152,11 @@ class RSSM(nn.Module):
         return post, prior
 
     # -- pieces -------------------------------------------------------------------
-    def _reset(self, state: State, action: torch.Tensor, is_first: torch.Tensor
-               ) -> tuple[State, torch.Tensor]:
-        if not bool(is_first.any()):
+    def _reset(self, state: State, action: torch.Tensor, is_first: torch.Tensor,
+               any_first: bool | None = None) -> tuple[State, torch.Tensor]:
+        # a step where no row starts an episode keeps the state as it is (the same graph,
+        # so the same gradients, as with the select); ``any_first`` comes from the host
+        if not (bool(is_first.any()) if any_first is None else any_first):
             return state, action
         first = is_first.to(torch.bool)
         init = self.initial(first.shape[0])

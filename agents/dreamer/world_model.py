@@ -37,7 +37,9 @@ def preprocess(batch: Mapping[str, Any], device: torch.device | str = "cpu"
     """Replay batch (numpy, see the agent contract) → torch tensors the model reads.
 
     Adds ``image`` (float32, obs/255 - 0.5), ``prev_action`` (the action that led to each
-    observation; zero at index 0 and where ``is_first``) and ``cont`` (1 - is_terminal).
+    observation; zero at index 0 and where ``is_first``), ``cont`` (1 - is_terminal) and
+    ``first_steps`` (a list, on the host: does any row start an episode at step t? The
+    dynamics reads it instead of asking the device at every step).
     """
     obs = batch["obs"]
     if isinstance(obs, Mapping):
@@ -47,8 +49,10 @@ def preprocess(batch: Mapping[str, Any], device: torch.device | str = "cpu"
     out["image"] = obs.to(torch.float32) / 255.0 - 0.5
     action = torch.as_tensor(np.asarray(batch["action"]), dtype=torch.float32, device=device)
     out["action"] = action
-    is_first = torch.as_tensor(np.asarray(batch["is_first"]), dtype=torch.bool, device=device)
+    first = np.asarray(batch["is_first"], dtype=bool)
+    is_first = torch.as_tensor(first, device=device)
     out["is_first"] = is_first
+    out["first_steps"] = first.any(0).tolist()
     prev = torch.zeros_like(action)
     prev[:, 1:] = action[:, :-1]
     out["prev_action"] = torch.where(is_first.unsqueeze(-1), torch.zeros_like(prev), prev)
@@ -105,7 +109,7 @@ class WorldModel(nn.Module):
         if embed is None:
             embed = self.embed(data["image"])
         post, prior = self.dynamics.observe(embed, data["prev_action"], data["is_first"],
-                                            state)
+                                            state, data.get("first_steps"))
         return post, prior, embed
 
     def reward(self, feat: torch.Tensor) -> torch.Tensor:
@@ -130,7 +134,7 @@ class WorldModel(nn.Module):
 
     def loss(self, data: Mapping[str, torch.Tensor], embed: torch.Tensor | None = None,
              state: State | None = None
-             ) -> tuple[torch.Tensor, State, dict[str, float]]:
+             ) -> tuple[torch.Tensor, State, dict[str, torch.Tensor]]:
         """Total world-model loss (scalar), the posterior states and metrics."""
         cfg = self.cfg
         post, prior, embed = self.observe(data, embed, state)
@@ -142,19 +146,21 @@ class WorldModel(nn.Module):
         dyn, rep, kl = self.kl_losses(post, prior)
         per_step = (cfg["image_scale"] * image_loss + cfg["cont_scale"] * cont_loss
                     + cfg["beta_dyn"] * dyn + cfg["beta_rep"] * rep)
-        metrics = {"image_loss": image_loss.mean().item(), "cont_loss": cont_loss.mean().item(),
-                   "dyn_loss": dyn.mean().item(), "rep_loss": rep.mean().item(),
-                   "kl": kl.mean().item()}
+        # tensors: the agent converts them once, after the update (no sync inside it)
+        metrics = {"image_loss": image_loss.detach().mean(),
+                   "cont_loss": cont_loss.detach().mean(),
+                   "dyn_loss": dyn.detach().mean(), "rep_loss": rep.detach().mean(),
+                   "kl": kl.mean()}
         if "reward" in data:
             reward_loss = self.reward_loss(feat, data["reward"])
             per_step = per_step + cfg["reward_scale"] * reward_loss
-            metrics["reward_loss"] = reward_loss.mean().item()
+            metrics["reward_loss"] = reward_loss.detach().mean()
         total = per_step.mean()
         for extra in self.extra_losses:
             value, extra_metrics = extra(self, data, embed, post)
             total = total + value
             metrics.update(extra_metrics)
-        metrics["model_loss"] = total.item()
+        metrics["model_loss"] = total.detach()
         return total, post, metrics
 
     def imagine(self, policy, start: State, horizon: int) -> dict[str, Any]:

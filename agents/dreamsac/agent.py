@@ -60,20 +60,32 @@ class DreamSAC(DreamerAgent):
     # part of every stored result's key: bump when results would change. 2: imagination
     # differentiable through the integrator (the actor's gradient), Opt B freezes h_t's
     # GRU, no prior at a mid-episode chunk start. 3: the backbone's imagined continue is
-    # the head's mode (DreamerV3 version 2).
-    version = "3"
+    # the head's mode (DreamerV3 version 2). 4: the augmentations' seeds come from a host
+    # generator (no device sync); imagination draws its action noise for all starts at
+    # once and may run in chunks of starts (issue 14).
+    version = "4"
 
     behavior_class = DreamSACBehavior
     resolve_config = staticmethod(resolve_config)
 
     def __init__(self, observation_space: gym.Space, action_space: gym.spaces.Box,
                  config: Mapping[str, Any] | None = None, seed: int = 0):
+        # host-side draws (the augmentations' seeds for kornia) come from a CPU generator,
+        # so an update on a GPU never waits for a number drawn on the device
+        self.host_generator = torch.Generator(device="cpu")
+        self.host_generator.manual_seed(int(seed) + 0x5EED)
         super().__init__(observation_space, action_space, config, seed)
         self.env_steps = 0                   # reward-free env steps seen (t of Eq. 18)
         self.t_anneal = self.cfg["t_anneal"]
 
     def stream_names(self) -> tuple[str, ...]:
         return EXPLORATION[self.cfg["exploration"]]
+
+    def _share_generator(self) -> None:
+        super()._share_generator()
+        for m in self.wm.modules():
+            if hasattr(m, "host_generator"):
+                m.host_generator = self.host_generator
 
     # -- construction --------------------------------------------------------------------
     def build_world_model(self) -> WorldModel:
@@ -126,7 +138,8 @@ class DreamSAC(DreamerAgent):
     # -- checkpoints -----------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
         out = super().state_dict()
-        out["dreamsac"] = {"env_steps": self.env_steps, "t_anneal": self.t_anneal}
+        out["dreamsac"] = {"env_steps": self.env_steps, "t_anneal": self.t_anneal,
+                           "host_generator": self.host_generator.get_state()}
         return out
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -134,3 +147,5 @@ class DreamSAC(DreamerAgent):
         extra = state.get("dreamsac", {})
         self.env_steps = int(extra.get("env_steps", 0))
         self.t_anneal = extra.get("t_anneal", self.t_anneal)
+        if "host_generator" in extra:
+            self.host_generator.set_state(extra["host_generator"].cpu())

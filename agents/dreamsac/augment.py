@@ -7,9 +7,10 @@ In order: random resized crop (scale 0.8–1.0, ratio 0.75–1.33), random persp
 own, nothing touches time.
 
 Seeded: kornia draws from torch's global generator, so :meth:`ViewAugment.__call__` takes
-a ``torch.Generator`` (or a seed), derives one seed from it and runs kornia inside
+a seed (or a ``torch.Generator``, on any device, to draw one from) and runs kornia inside
 ``torch.random.fork_rng`` — the global generator is left untouched and the same seed gives
-the same views.
+the same views. Pass a seed drawn on the host inside an update: drawing it from a CUDA
+generator is a device-to-host copy.
 """
 from __future__ import annotations
 
@@ -43,7 +44,8 @@ class ViewAugment(nn.Module):
         if isinstance(generator, int):
             seed = generator
         else:
-            seed = int(torch.randint(0, 2 ** 31 - 1, (1,), generator=generator))
+            device = generator.device if generator is not None else images.device
+            seed = int(torch.randint(0, 2 ** 31 - 1, (1,), generator=generator, device=device))
         x = (images.float() + 0.5).clamp(0.0, 1.0).permute(0, 3, 1, 2)
         devices = [images.device] if images.device.type == "cuda" else []
         with torch.random.fork_rng(devices=devices):

@@ -21,5 +21,7 @@ def info_nce(z1: torch.Tensor, z2: torch.Tensor, tau: float = 0.07) -> torch.Ten
     z = F.normalize(torch.cat([z1, z2], 0).float(), dim=-1)
     sim = z @ z.T / tau
     sim = sim.masked_fill(torch.eye(2 * k, dtype=torch.bool, device=z.device), float("-inf"))
-    target = torch.cat([torch.arange(k, 2 * k), torch.arange(0, k)]).to(z.device)
+    # made on the device: a CPU tensor moved there would be a host-to-device copy
+    target = torch.cat([torch.arange(k, 2 * k, device=z.device),
+                        torch.arange(0, k, device=z.device)])
     return F.cross_entropy(sim, target)

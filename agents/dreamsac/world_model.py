@@ -150,8 +150,9 @@ class SlotHamiltonianDynamics(nn.Module):
         x = self.gru_in(torch.cat([state["z"].flatten(-2), action], -1))
         return self.gru(x, state["deter"])
 
-    def _reset(self, state: State, action: torch.Tensor, is_first: torch.Tensor):
-        if not bool(is_first.any()):
+    def _reset(self, state: State, action: torch.Tensor, is_first: torch.Tensor,
+               any_first: bool | None = None):
+        if not (bool(is_first.any()) if any_first is None else any_first):
             return state, action
         init = self.initial(is_first.shape[0])
         m = is_first.to(torch.bool).view(-1, 1)
@@ -195,9 +196,12 @@ class SlotHamiltonianDynamics(nn.Module):
         return self._posterior(state, deter, kv, sample)
 
     def observe(self, embed: torch.Tensor, prev_action: torch.Tensor, is_first: torch.Tensor,
-                state: State | None = None) -> tuple[State, State]:
+                state: State | None = None, first_steps: list[bool] | None = None
+                ) -> tuple[State, State]:
         b, t = embed.shape[:2]
         fresh = state is None
+        if first_steps is None:      # one device sync for the sequence, not one per step
+            first_steps = is_first.any(0).tolist()
         if fresh:
             state = self.initial(b)
         k_all, v_all = self.slot_attn.keys_values(self._locs(embed))    # all frames at once
@@ -205,7 +209,7 @@ class SlotHamiltonianDynamics(nn.Module):
         posts = []
         z0 = state["z"]
         for i in range(t):
-            state, act = self._reset(state, prev_action[:, i], is_first[:, i])
+            state, act = self._reset(state, prev_action[:, i], is_first[:, i], first_steps[i])
             deter = self._recur(state, act)
             state = self._posterior(state, deter, (ks[i], vs[i]), sample=True)
             posts.append(state)
@@ -343,14 +347,18 @@ class ViewpointLoss(nn.Module):
         self.scale, self.tau = cfg["vr_scale"], cfg["tau"]
         self.frames = cfg["vr_frames"] or cfg["batch_size"]
         self.augment = ViewAugment(image_size)
-        self.generator: torch.Generator | None = None
+        self.generator: torch.Generator | None = None       # the agent's (device) generator
+        # kornia needs its seeds on the host: a CPU generator (the agent's, checkpointed)
+        self.host_generator: torch.Generator | None = None
 
     def views(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         flat = image.reshape(-1, *image.shape[-3:])
         k = min(self.frames, flat.shape[0])
         idx = torch.randperm(flat.shape[0], generator=self.generator, device=flat.device)[:k]
         x = flat[idx]
-        return self.augment(x, self.generator), self.augment(x, self.generator)
+        seeds = torch.randint(0, 2 ** 31 - 1, (2,), generator=self.host_generator,
+                              device="cpu").tolist()
+        return self.augment(x, seeds[0]), self.augment(x, seeds[1])
 
     def forward(self, wm, data, embed, post) -> tuple[torch.Tensor, dict[str, float]]:
         if self.scale == 0 or not any(p.requires_grad for p in wm.encoder.parameters()):
@@ -359,4 +367,4 @@ class ViewpointLoss(nn.Module):
         za = wm.dynamics.encode_frames(wm.encoder(a)).flatten(1)
         zb = wm.dynamics.encode_frames(wm.encoder(b)).flatten(1)
         loss = info_nce(za, zb, self.tau)
-        return self.scale * loss, {"vr_loss": loss.item()}
+        return self.scale * loss, {"vr_loss": loss.detach()}

@@ -51,7 +51,7 @@ class ICM(RewardStream):
         loss.backward()
         nn.utils.clip_grad_norm_(self.parameters(), self.clip)
         self.opt.step()
-        return {"icm_inverse_loss": inv_loss.item(), "icm_forward_loss": fwd_loss.item()}
+        return {"icm_inverse_loss": inv_loss.detach(), "icm_forward_loss": fwd_loss.detach()}
 
     def reward(self, traj: Imagined) -> torch.Tensor:
         e = self.embed(traj.feat)

@@ -105,7 +105,7 @@ class Plan2Explore(RewardStream):
         loss.backward()
         nn.utils.clip_grad_norm_(self.parameters(), self.clip)
         self.opt.step()
-        return {"p2e_loss": loss.item() / self.ensemble.members}
+        return {"p2e_loss": loss.detach() / self.ensemble.members}
 
     def reward(self, traj: Imagined) -> torch.Tensor:
         inp = self._inputs(traj.dynamics, {k: v[:-1] for k, v in traj.state.items()},

@@ -130,9 +130,8 @@ class RND(RewardStream):
         params = [p for g in self.opt.param_groups for p in g["params"]]
         nn.utils.clip_grad_norm_(params, self.clip)
         self.opt.step()
-        return {"rnd_pred_loss": pred_loss.item(), "rnd_head_loss": head_loss.item(),
-                "rnd_reward_real": target.mean().item(),
-                "rnd_reward_std": float(self.rew_rms.std)}
+        return {"rnd_pred_loss": pred_loss.detach(), "rnd_head_loss": head_loss.detach(),
+                "rnd_reward_real": target.mean(), "rnd_reward_std": self.rew_rms.std}
 
     def reward(self, traj: Imagined) -> torch.Tensor:
         return TwoHot(self.head(traj.feat[1:])).mean()

@@ -166,9 +166,24 @@ def resolve_config(agent_cls: type, budget: str, overrides: tuple[tuple[str, Any
     return cfg
 
 
+#: agent settings that name no other experiment, with the value a job's key records for
+#: them whatever they hold: ``device`` (a job keeps its key, its results and its
+#: checkpoints when it moves between a CPU and a GPU machine; "cpu" is what every key
+#: recorded before the default became "auto").
+HASH_PINNED: dict[str, Any] = {"device": "cpu"}
+#: agent settings added after results were stored: left out of the key while they hold
+#: the value every older job ran with, so those keys stay what they were.
+HASH_OMITTED_DEFAULTS: dict[str, Any] = {"precision": "fp32"}
+
+
 def hashed_config(config: Mapping[str, Any]) -> dict[str, Any]:
-    """The part of a config that can change results (runtime fields dropped)."""
-    return {k: v for k, v in config.items() if k not in B.RUNTIME_FIELDS}
+    """The part of a config that can change results (runtime fields dropped; see
+    :data:`HASH_PINNED` and :data:`HASH_OMITTED_DEFAULTS`)."""
+    out = {k: HASH_PINNED.get(k, v) for k, v in config.items() if k not in B.RUNTIME_FIELDS}
+    for k, v in HASH_OMITTED_DEFAULTS.items():
+        if k in out and out[k] == v:
+            del out[k]
+    return out
 
 
 def digest(obj: Any, n: int = 16) -> str:

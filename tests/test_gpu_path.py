@@ -1,0 +1,184 @@
+"""The GPU path, checked on a CPU-only machine (issue 14).
+
+- the DreamerV3 family computes exactly what it computed before (long runs stay valid);
+- device discipline of one update: no host synchronisation, every factory names its
+  device, every random draw uses a generator of its own device (a torch function mode,
+  :class:`agents.dreamer.discipline.DeviceDiscipline`, watching the real update);
+- checkpoints load on the CPU whatever the agent's device (a generator's state must stay
+  a CPU byte tensor) and are data, never code (``weights_only``);
+- ``device="auto"`` and job keys that do not depend on the device.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+
+import pytest
+import torch
+
+from agents.dreamer.agent import (DreamerV3, DreamerV3ICM, DreamerV3P2E, DreamerV3RND,
+                                  host_metrics)
+from agents.dreamer.discipline import DeviceDiscipline
+from agents.dreamer.runtime import resolve_device
+from agents.dreamsac.agent import DreamSAC
+from ood_suite.evaluator.agent import ADAPT_A, ADAPT_B, PRETRAIN, SCRATCH
+from ood_suite.evaluator.protocols import JobSpec, resolve
+
+from test_dreamer import ACT, OBS, synthetic_batch
+
+REFERENCE = os.path.join(os.path.dirname(__file__), "data", "dreamer_family_reference.json")
+FAMILY = [DreamerV3, DreamerV3RND, DreamerV3ICM, DreamerV3P2E]
+
+
+def _reference() -> dict:
+    with open(REFERENCE) as f:
+        return json.load(f)
+
+
+def _fingerprint(agent) -> str:
+    h = hashlib.sha256()
+    for module in [agent.wm, agent.behavior, *agent.streams]:
+        for _, v in sorted(module.state_dict().items()):
+            h.update(v.detach().cpu().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+# --- the DreamerV3 family is unchanged ------------------------------------------------
+@pytest.mark.parametrize("cls", FAMILY, ids=lambda c: c.name)
+@pytest.mark.parametrize("phase", [PRETRAIN, SCRATCH, ADAPT_B])
+def test_dreamer_family_updates_are_bitwise_what_they_were(cls, phase):
+    """Two fixed-seed updates (a mid-sequence episode start included) give the parameters
+    and metrics recorded from the code before this issue: host-sync removal, tensor
+    metrics and the device plumbing change nothing the running jobs compute."""
+    ref = _reference()
+    if ref["torch"] != torch.__version__:
+        pytest.skip(f"reference recorded with torch {ref['torch']}")
+    agent = cls(OBS, ACT, {"preset": "tiny", "imag_starts": 8}, seed=3)
+    agent.begin_phase(phase)
+    for i in range(2):
+        batch = synthetic_batch(2, 8, seed=i, reward=phase != PRETRAIN)
+        batch["is_first"][1, 5] = True
+        metrics = agent.train(batch)
+    want = ref["updates"][f"{cls.name}/{phase}"]
+    assert metrics == want["metrics"]
+    assert _fingerprint(agent) == want["params"]
+
+
+def test_job_keys_do_not_depend_on_the_device_and_stay_what_they_were():
+    ref = _reference()["config_hashes"]
+    for name, want in ref.items():
+        agent, budget = name.split("/")
+        protocol = "oracle" if agent == "oracle" else "zeroshot-b"
+        for over in [(), (("device", "cuda:1"),), (("device", "cpu"),)]:
+            job = resolve(JobSpec(agent, "CartpoleSwingup-v0", protocol, budget, 0, over))
+            assert job.config_hash == want, (name, over)
+    bf16 = resolve(JobSpec("dreamerv3", "CartpoleSwingup-v0", "zeroshot-b", "smoke", 0,
+                           (("precision", "bf16"),)))
+    assert bf16.config_hash != ref["dreamerv3/smoke"]      # a precision changes results
+
+
+# --- device ---------------------------------------------------------------------------
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU fallback")
+def test_auto_device_falls_back_to_cpu_and_cuda_fails_clearly():
+    agent = DreamerV3(OBS, ACT, {"preset": "tiny"}, seed=0)
+    assert DreamerV3.default_config("paper")["device"] == "auto"
+    assert agent.device == torch.device("cpu")
+    assert resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(RuntimeError, match="no CUDA device"):
+        DreamerV3(OBS, ACT, {"preset": "tiny", "device": "cuda:1"}, seed=0)
+    with pytest.raises(ValueError, match="precision"):
+        DreamerV3(OBS, ACT, {"preset": "tiny", "precision": "fp16"}, seed=0)
+
+
+@pytest.mark.parametrize("cls", [DreamerV3, DreamerV3P2E, DreamSAC], ids=lambda c: c.name)
+@pytest.mark.parametrize("phase", [PRETRAIN, SCRATCH, ADAPT_A])
+def test_an_update_never_syncs_and_keeps_every_tensor_on_the_device(cls, phase):
+    """The update (everything in ``train`` but the final conversion of the metrics) makes
+    no host synchronisation, names the device of every tensor it creates and draws every
+    random number on its generator's device. The old code failed this: ``bool(is_first
+    .any())`` at every step, ~20 ``.item()``, kornia's seed drawn with no ``device=`` from
+    the agent's (on a GPU: CUDA) generator, InfoNCE's labels made on the CPU."""
+    agent = cls(OBS, ACT, {"preset": "tiny"}, seed=0)
+    agent.begin_phase(phase)
+    batch = synthetic_batch(2, 8, reward=phase != PRETRAIN)
+    batch["is_first"][0, 4] = True
+    with DeviceDiscipline(agent.device) as watch:
+        metrics = agent._update(batch, phase)
+    assert watch.problems == []
+    assert metrics and all(isinstance(v, (torch.Tensor, float)) for v in metrics.values())
+    assert all(isinstance(v, float) for v in host_metrics(metrics).values())
+
+
+def test_device_discipline_flags_what_it_is_meant_to(tmp_path):
+    """The watcher itself, on calls made from this file (its root): each kind of fault is
+    reported once, a deliberate host tensor is not."""
+    x = torch.ones(3)
+    gen = torch.Generator()
+    with DeviceDiscipline("cuda", root=os.path.dirname(__file__)) as watch:
+        x.sum().item()
+        float(x.sum())
+        bool(x.any())
+        torch.zeros(2)                                     # no device=
+        torch.ones(2, device=torch.device("cpu"))          # not the agent's device
+        torch.randperm(4, generator=gen, device="cpu").tolist()   # host on purpose: fine
+        x.new_zeros(2)                                     # inherits x's device: fine
+    assert [s.split(": ", 1)[1] for s in watch.syncs] == [
+        "host sync item()", "host sync float()", "host sync bool()"]
+    assert [p.split(": ", 1)[1] for p in watch.misplaced] == [
+        "torch.zeros without device=", "torch.ones on cpu, not the agent's cuda"]
+    with DeviceDiscipline("cpu", root=os.path.dirname(__file__)) as watch:
+        torch.randn(2, device="cpu", generator=gen)
+        torch.randn(2, generator=gen, device=torch.device("cpu"))
+    assert watch.problems == []
+
+
+# --- checkpoints ----------------------------------------------------------------------
+@pytest.mark.parametrize("cls", [DreamerV3RND, DreamSAC], ids=lambda c: c.name)
+def test_load_reads_on_the_cpu_whatever_the_agents_device(cls, tmp_path):
+    """The checkpoint is read onto the CPU and each tensor then goes where it belongs: the
+    modules' to their device, the generator's state stays a CPU byte tensor. The agent's
+    ``device`` is set to ``meta`` here, a second device type without values: the old
+    ``torch.load(map_location=self.device)`` handed ``Generator.set_state`` a meta tensor
+    (``TypeError: RNG state must be a torch.ByteTensor``, as a CUDA one on a GPU)."""
+    agent = cls(OBS, ACT, {"preset": "tiny"}, seed=1)
+    agent.begin_phase(PRETRAIN)
+    agent.train(synthetic_batch(2, 8, reward=False))
+    path = str(tmp_path / "agent")
+    agent.save(path)
+    fresh = cls(OBS, ACT, {"preset": "tiny"}, seed=5)
+    fresh.device = torch.device("meta")
+    fresh.load(path)
+    assert torch.equal(fresh.generator.get_state(), agent.generator.get_state())
+    for (k, a), (_, b) in zip(sorted(agent.wm.state_dict().items()),
+                              sorted(fresh.wm.state_dict().items())):
+        assert b.device.type == "cpu" and torch.equal(a, b), k
+
+
+class _Payload:
+    """Unpickling this runs code: what a foreign checkpoint can do to ``pickle.load``."""
+
+    def __reduce__(self):
+        return (os.makedirs, (os.environ["OOD_TEST_PWNED"],))
+
+
+def test_a_checkpoint_is_data_never_code(tmp_path, monkeypatch):
+    target = tmp_path / "pwned"
+    monkeypatch.setenv("OOD_TEST_PWNED", str(target))
+    agent = DreamerV3(OBS, ACT, {"preset": "tiny"}, seed=0)
+    evil = tmp_path / "evil"
+    state = agent.state_dict()
+    state["extra"] = _Payload()
+    torch.save(state, str(evil))
+    with pytest.raises(ValueError) as err:
+        agent.load(str(evil))
+    assert not target.exists()                      # nothing of the file was run
+    assert "not a loadable DreamerV3 checkpoint" in str(err.value)
+    assert "\n" not in str(err.value)               # one line for the job's error
+    corrupt = tmp_path / "corrupt"
+    corrupt.write_bytes(b"\x80\x04not a checkpoint")
+    with pytest.raises(ValueError, match="not a loadable"):
+        agent.load(str(corrupt))
+    torch.load(str(evil), weights_only=False)      # what the old load did: it runs
+    assert target.exists()
