@@ -182,3 +182,99 @@ def test_a_checkpoint_is_data_never_code(tmp_path, monkeypatch):
         agent.load(str(corrupt))
     torch.load(str(evil), weights_only=False)      # what the old load did: it runs
     assert target.exists()
+
+
+# --- GPUs in the backends -------------------------------------------------------------
+def _probe_jobs(seeds):
+    from test_evaluator_helpers import ENV_A, tiny
+    return [resolve(JobSpec("gpu_probe_agent:GpuProbeAgent", ENV_A, "zeroshot", "smoke", s,
+                            tiny(pretrain_steps=40, adapt_steps=40, eval_episodes=1)))
+            for s in seeds]
+
+
+def _probes(path) -> dict[int, dict]:
+    return {int(p.stem): json.loads(p.read_text()) for p in path.glob("*.json")}
+
+
+def _run(jobs, backend, tmp_path):
+    from ood_suite.evaluator import backends
+    from ood_suite.evaluator.store import ResultsStore
+    store = ResultsStore(str(tmp_path / "r.sqlite"))
+    try:
+        out = backends.run_grid(jobs, store, backend, runs_dir=str(tmp_path / "runs"))
+    finally:
+        store.close()
+    assert len(out["done"]) == len(jobs), out
+
+
+def test_local_workers_get_their_own_gpu_round_robin(tmp_path, monkeypatch):
+    """Two GPUs visible to the driver (a machine without any: the ids are what matters),
+    two workers: the concurrent jobs see one GPU each, different ones, as their only
+    device; ``auto`` still resolves to the CPU where CUDA is absent."""
+    from ood_suite.evaluator import backends
+    probe = tmp_path / "probe"
+    probe.mkdir()
+    monkeypatch.setenv("OOD_GPU_PROBE_DIR", str(probe))
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "3,5")
+    opts = {"runs_dir": str(tmp_path / "runs"), "tensorboard": False}
+    backend = backends.LocalBackend(2, opts)
+    assert backend.gpus == ["3", "5"]
+    _run(_probe_jobs([0, 1]), backend, tmp_path)
+    seen = _probes(probe)
+    assert sorted(p["visible"] for p in seen.values()) == ["3", "5"]
+    if not torch.cuda.is_available():
+        assert {p["auto"] for p in seen.values()} == {"cpu"}
+    # the driver's own environment is left as it was
+    assert os.environ["CUDA_VISIBLE_DEVICES"] == "3,5"
+    # least loaded first: a third job while two run goes to the first GPU again
+    backend.procs = {"a": None, "b": None}
+    backend.gpu_of = {"a": "3", "b": "5"}
+    assert backend._next_gpu() == "3"
+    backend.gpu_of = {"a": "3", "b": "3"}
+    assert backend._next_gpu() == "5"
+    # --gpus-per-job 0: CPU jobs, every GPU hidden
+    hidden = backends.LocalBackend(1, opts, gpus_per_job=0)
+    assert hidden._next_gpu() == ""
+
+
+def test_the_job_log_says_which_device_the_agent_uses(tmp_path, monkeypatch):
+    from ood_suite.evaluator import backends
+    monkeypatch.setenv("OOD_GPU_PROBE_DIR", str(tmp_path))
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "")
+    lines: list[str] = []
+    opts = {"runs_dir": str(tmp_path / "runs"), "tensorboard": False, "log": lines.append}
+    _run(_probe_jobs([0]), backends.InlineBackend(opts), tmp_path)
+    want = "agent on cpu, CUDA_VISIBLE_DEVICES=''"
+    assert any(line.endswith(want) for line in lines), lines
+
+
+def test_ray_tasks_ask_for_gpus_and_each_sees_its_own(tmp_path, monkeypatch):
+    """A Ray node with two logical GPUs on a machine without any: with
+    ``--gpus-per-job 1`` the two concurrent tasks get different GPUs (Ray's
+    ``CUDA_VISIBLE_DEVICES``); with 0.5 each task sees one GPU and up to 4 run at once;
+    asking for more than the cluster has is refused."""
+    ray = pytest.importorskip("ray")
+    from ood_suite.evaluator import backends
+    probe = tmp_path / "probe"
+    probe.mkdir()
+    monkeypatch.setenv("OOD_GPU_PROBE_DIR", str(probe))
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    here = os.path.dirname(os.path.abspath(__file__))        # Ray's workers import the probe
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
+        p for p in (here, os.path.dirname(here), os.environ.get("PYTHONPATH")) if p))
+    ray.init(num_cpus=2, num_gpus=2, include_dashboard=False, log_to_driver=False,
+             address="local")
+    try:
+        opts = {"runs_dir": str(tmp_path / "runs"), "tensorboard": False}
+        backend = backends.RayBackend(2, None, opts, gpus_per_job=1)
+        assert backend.capacity == 2
+        _run(_probe_jobs([0, 1]), backend, tmp_path)
+        seen = _probes(probe)
+        assert sorted(p["visible"] for p in seen.values()) == ["0", "1"]
+        assert backends.RayBackend(8, None, opts, gpus_per_job=0.5).capacity == 4
+        with pytest.raises(backends.BackendError, match="has 2 GPU"):
+            backends.RayBackend(2, None, opts, gpus_per_job=3)
+        cpu_only = backends.RayBackend(2, None, opts, gpus_per_job=0)
+        assert cpu_only.gpus_per_job == 0 and cpu_only.capacity == 2
+    finally:
+        ray.shutdown()

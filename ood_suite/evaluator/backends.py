@@ -19,6 +19,17 @@ results store. Workers run :func:`ood_suite.evaluator.runner.run_job` on a job's
   ``--runs-dir`` at the same absolute path (a shared filesystem): tasks write checkpoints,
   logs and the stage cache there, and a retried job resumes from whichever node runs it;
   the results store is written by the driver only.
+
+GPUs (``--gpus-per-job G``): a torch agent's ``device="auto"`` takes whatever GPU its
+process sees, so the backends decide what each job sees through ``CUDA_VISIBLE_DEVICES``.
+
+- ``local``: every worker sees one GPU of those visible to the driver, round-robin (the
+  least loaded first), as ``cuda:0``; more workers than GPUs share them. ``G = 0`` hides
+  every GPU (CPU jobs). With no GPU visible nothing is set.
+- ``ray``: each task asks for ``num_gpus=G`` (fractional: 0.5 puts two jobs on a GPU) and
+  Ray sets its ``CUDA_VISIBLE_DEVICES``; at most ⌊GPUs of the cluster / G⌋ jobs run at
+  once. Unset, G is 1 on a cluster with GPUs and 0 on one without (Ray then hides every
+  GPU from the task: a task asking for none sees none).
 """
 from __future__ import annotations
 
@@ -62,6 +73,24 @@ def _die_with_parent(parent_pid: int) -> None:
 
 def _options(opts: dict, progress: Callable | None) -> RunOptions:
     return RunOptions(progress=progress, **opts)
+
+
+def visible_gpus() -> list[str]:
+    """The GPUs this process may hand out: ``CUDA_VISIBLE_DEVICES`` if set (its entries,
+    indices or UUIDs), else every GPU torch counts (without initialising CUDA)."""
+    env = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if env is not None:
+        return [d.strip() for d in env.split(",") if d.strip() and d.strip() != "-1"]
+    try:
+        import torch
+    except ImportError:
+        return []
+    return [str(i) for i in range(torch.cuda.device_count())]
+
+
+def _gpu_check(gpus_per_job: float | None) -> None:
+    if gpus_per_job is not None and gpus_per_job < 0:
+        raise BackendError(f"--gpus-per-job {gpus_per_job}: must be >= 0")
 
 
 def _local_worker(job: dict, opts: dict, events, parent_pid: int) -> None:
@@ -115,21 +144,43 @@ class InlineBackend:
 
 
 class LocalBackend:
-    """A pool of ``workers`` concurrent ``spawn`` processes, one per job."""
+    """A pool of ``workers`` concurrent ``spawn`` processes, one per job; each sees one
+    GPU of the driver's, round-robin (see the module docstring)."""
 
-    def __init__(self, workers: int, opts: dict):
+    def __init__(self, workers: int, opts: dict, gpus_per_job: float | None = None):
+        _gpu_check(gpus_per_job)
         self.capacity = max(1, int(workers))
         self.opts = opts
         self.ctx = mp.get_context("spawn")
         self.events = self.ctx.Queue()
         self.procs: dict[str, mp.process.BaseProcess] = {}
         self.resolved: set[str] = set()
+        self.gpus = [] if gpus_per_job == 0 else visible_gpus()
+        self.hide_gpus = gpus_per_job == 0
+        self.gpu_of: dict[str, str] = {}
+
+    def _next_gpu(self) -> str | None:
+        if not self.gpus:
+            return "" if self.hide_gpus else None
+        load = collections.Counter(self.gpu_of[k] for k in self.procs if k in self.gpu_of)
+        return min(self.gpus, key=lambda g: (load[g], self.gpus.index(g)))
 
     def submit(self, key: str, job: dict) -> None:
         _worker_env()  # the child inherits the environment before importing mujoco
+        gpu = self._next_gpu()
         p = self.ctx.Process(target=_local_worker, args=(job, self.opts, self.events, os.getpid()),
                              name=f"ood-eval-job-{key[:8]}", daemon=False)
-        p.start()
+        saved = os.environ.get("CUDA_VISIBLE_DEVICES")
+        try:
+            if gpu is not None:       # a spawned child copies the environment at start
+                os.environ["CUDA_VISIBLE_DEVICES"] = gpu
+                self.gpu_of[key] = gpu
+            p.start()
+        finally:
+            if saved is None:
+                os.environ.pop("CUDA_VISIBLE_DEVICES", None)
+            else:
+                os.environ["CUDA_VISIBLE_DEVICES"] = saved
         self.procs[key] = p
         self.resolved.discard(key)      # a job started again (retry) is live again
 
@@ -167,6 +218,9 @@ class LocalBackend:
                     out.append(("error", key, f"{WORKER_DIED} ({why}) without a result"))
                 self.resolved.add(key)
                 del self.procs[key]
+        for key in list(self.gpu_of):
+            if key not in self.procs:
+                del self.gpu_of[key]
         return out
 
     def stop(self) -> None:
@@ -204,7 +258,9 @@ def _ray_job(job: dict, opts: dict, progress_queue) -> dict:
 class RayBackend:
     """One Ray task per job; the driver waits with ``ray.wait`` and writes the results."""
 
-    def __init__(self, workers: int, address: str | None, opts: dict):
+    def __init__(self, workers: int, address: str | None, opts: dict,
+                 gpus_per_job: float | None = None):
+        _gpu_check(gpus_per_job)
         try:
             import ray
             from ray.util.queue import Queue
@@ -228,6 +284,16 @@ class RayBackend:
                 raise BackendError(f"ray.init failed: {type(e).__name__}: {e}") from None
         total = int(ray.cluster_resources().get("CPU", 1))
         self.capacity = max(1, int(workers) if workers else total)
+        cluster_gpus = float(ray.cluster_resources().get("GPU", 0))
+        self.gpus_per_job = (float(gpus_per_job) if gpus_per_job is not None
+                             else (1.0 if cluster_gpus > 0 else 0.0))
+        if self.gpus_per_job > 0:
+            if self.gpus_per_job > cluster_gpus:
+                raise BackendError(f"--gpus-per-job {self.gpus_per_job:g}, but the Ray "
+                                   f"cluster has {cluster_gpus:g} GPU(s)")
+            if self.gpus_per_job > 1 and not self.gpus_per_job.is_integer():
+                raise BackendError("--gpus-per-job above 1 must be a whole number (Ray)")
+            self.capacity = min(self.capacity, int(cluster_gpus / self.gpus_per_job + 1e-9))
         # a task never asks for more CPUs than one node has: Ray would never schedule it
         self.node_cpus = max([int(n.get("Resources", {}).get("CPU", 0))
                               for n in ray.nodes() if n.get("Alive")] or [total]) or 1
@@ -241,7 +307,9 @@ class RayBackend:
         return min(max(1, int(job["config"].get("num_envs", 1))), self.node_cpus)
 
     def submit(self, key: str, job: dict) -> None:
-        task = self.remote.options(num_cpus=self.task_cpus(job))
+        gpus = getattr(self, "gpus_per_job", 0.0)
+        task = (self.remote.options(num_cpus=self.task_cpus(job), num_gpus=gpus) if gpus
+                else self.remote.options(num_cpus=self.task_cpus(job)))
         self.refs[task.remote(job, self.opts, self.progress)] = key
 
     def poll(self, timeout: float) -> list[tuple[str, str, Any]]:
@@ -283,11 +351,15 @@ class RayBackend:
             self.ray.shutdown()
 
 
-def make_backend(name: str, workers: int, address: str | None, opts: dict):
+def make_backend(name: str, workers: int, address: str | None, opts: dict,
+                 gpus_per_job: float | None = None):
     if name == "local":
-        return InlineBackend(opts) if int(workers) == 0 else LocalBackend(workers, opts)
+        if int(workers) == 0:     # in the driver: it sees what the driver sees
+            _gpu_check(gpus_per_job)
+            return InlineBackend(opts)
+        return LocalBackend(workers, opts, gpus_per_job)
     if name == "ray":
-        return RayBackend(workers, address, opts)
+        return RayBackend(workers, address, opts, gpus_per_job)
     raise BackendError(f"unknown backend {name!r}; available: local, ray")
 
 

@@ -61,6 +61,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, default=None,
                    help="concurrent jobs (local: processes, default 1, 0 = in this process; "
                         "ray: default all the cluster's CPUs)")
+    r.add_argument("--gpus-per-job", type=float, default=None, metavar="G",
+                   help="ray: GPUs each task asks for (fractional shares one, e.g. 0.5; "
+                        "default 1 on a cluster with GPUs, else 0); local: 0 hides the "
+                        "GPUs, otherwise each worker sees one of the visible GPUs, "
+                        "round-robin")
     r.add_argument("--results", default=DEFAULT_RESULTS,
                    help=f"results database (default {DEFAULT_RESULTS})")
     r.add_argument("--runs-dir", default=None,
@@ -292,7 +297,8 @@ def cmd_run(a: argparse.Namespace) -> int:
         opts = run_options(a, runs_dir)
         try:
             workers = a.workers if a.workers is not None else (1 if a.backend == "local" else 0)
-            backend = backends.make_backend(a.backend, workers, a.ray_address, opts)
+            gpus = {} if a.gpus_per_job is None else {"gpus_per_job": a.gpus_per_job}
+            backend = backends.make_backend(a.backend, workers, a.ray_address, opts, **gpus)
         except backends.BackendError as e:
             raise UsageError(str(e)) from None
         progress = (not a.no_progress) and sys.stderr.isatty()

@@ -321,11 +321,24 @@ class JobRunner:
         if self.agent is None:
             self.agent = self.agent_cls(obs_space, act_space, dict(self.cfg), self.seed)
             self.obs_space, self.act_space = obs_space, act_space
+            self._log_device()
         elif obs_space != self.obs_space or act_space != self.act_space:
             raise RuntimeError(f"env spaces changed between phases ({obs_space}, {act_space} "
                                f"vs {self.obs_space}, {self.act_space}); the agent cannot "
                                f"carry over")
         return self.agent
+
+    def _log_device(self) -> None:
+        """Say where a torch agent runs (its ``device`` attribute; others have none)."""
+        dev = getattr(self.agent, "device", None)
+        if dev is None:
+            return
+        what = str(dev)
+        if what.startswith("cuda"):
+            import torch
+            what += f" ({torch.cuda.get_device_name(dev)})"
+        seen = os.environ.get("CUDA_VISIBLE_DEVICES")
+        self.log(f"agent on {what}" + ("" if seen is None else f", CUDA_VISIBLE_DEVICES={seen!r}"))
 
     def _spaces_of(self, env_id: str):
         env = _make_env(env_id, env_kwargs_for(env_id, self.cfg, self.job.spec.env_id),
