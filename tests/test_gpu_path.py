@@ -15,6 +15,7 @@ import json
 import os
 import pickle
 
+import numpy as np
 import pytest
 import torch
 
@@ -278,3 +279,82 @@ def test_ray_tasks_ask_for_gpus_and_each_sees_its_own(tmp_path, monkeypatch):
         assert cpu_only.gpus_per_job == 0 and cpu_only.capacity == 2
     finally:
         ray.shutdown()
+
+
+# --- precision ------------------------------------------------------------------------
+@pytest.mark.parametrize("cls", [DreamerV3, DreamSAC], ids=lambda c: c.name)
+def test_bf16_autocast_trains_and_the_hamiltonian_stays_fp32(cls):
+    agent = cls(OBS, ACT, {"preset": "tiny", "precision": "bf16"}, seed=0)
+    agent.begin_phase(SCRATCH)
+    seen: list[torch.dtype] = []
+    if cls is DreamSAC:
+        ham = agent.wm.dynamics.ham
+        ham.H.register_forward_hook(lambda m, i, o: seen.append(o.dtype))
+    before = [p.detach().clone() for p in agent.behavior.actor.parameters()]
+    metrics = agent.train(synthetic_batch(2, 8))
+    assert all(np.isfinite(v) for v in metrics.values())
+    assert any(not torch.equal(a, p) for a, p in zip(before, agent.behavior.actor.parameters()))
+    assert all(p.dtype == torch.float32 for p in agent.wm.parameters())   # weights stay fp32
+    if cls is DreamSAC:
+        assert seen and set(seen) == {torch.float32}
+    with agent_autocast(agent):                  # the networks do run in bf16 there
+        embed = agent.wm.embed(torch.zeros(1, 64, 64, 3))
+    assert embed.dtype == torch.bfloat16
+
+
+def agent_autocast(agent):
+    from agents.dreamer.runtime import autocast
+    return autocast(agent.device, agent.precision)
+
+
+# --- memory: chunked imagination, checkpointed encoder --------------------------------
+@pytest.mark.parametrize("phase", [PRETRAIN, SCRATCH])
+def test_chunked_imagination_is_the_one_pass_update(phase):
+    """``imag_chunk`` computes the one-pass update in pieces: with the same seed, the
+    actor's and critics' parameters after an update agree to float rounding (the no-graph
+    pass and the graph pass differ by an ulp here and there), and so do the metrics."""
+    def run(**over):
+        agent = DreamSAC(OBS, ACT, {"preset": "tiny", "exploration": "symmetry_only",
+                                    **over}, seed=0)
+        agent.begin_phase(phase)
+        metrics = agent.train(synthetic_batch(2, 8, reward=phase != PRETRAIN))
+        return metrics, agent.behavior.state_dict()
+    (m1, p1), (m5, p5), (me, pe) = run(), run(imag_chunk=5), run(imag_chunk=16)
+    assert set(m5) == set(m1)
+    for k in p1:
+        assert torch.allclose(p5[k], p1[k], atol=1e-5, rtol=0), k
+        assert torch.equal(pe[k], p1[k]), k              # one chunk of all 16: one pass
+    for k in m1:
+        assert m5[k] == pytest.approx(m1[k], rel=1e-3, abs=1e-5), k
+
+
+def test_checkpointed_encoder_gives_the_same_gradients():
+    agent = DreamSAC(OBS, ACT, {"preset": "tiny"}, seed=0)
+    image = torch.rand(2, 3, 64, 64, 3) - 0.5
+    grads = []
+    for flag in (False, True):
+        agent.wm.cfg["checkpoint_encoder"] = flag
+        agent.wm.zero_grad()
+        agent.wm.embed(image).square().sum().backward()
+        grads.append([p.grad.clone() for p in agent.wm.encoder.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(*grads))
+
+
+def test_gpu_check_runs_its_checks_on_the_cpu(capsys):
+    """bench/gpu_check.py's logic, tiny preset on the CPU (the GPU run differs only in
+    the device and the preset); without CUDA and without --device it says so and exits 0."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        "gpu_check", os.path.join(os.path.dirname(__file__), "..", "bench", "gpu_check.py"))
+    gpu_check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gpu_check)
+    assert gpu_check.main(["--device", "cpu", "--dry", "--updates", "1",
+                           "--skip-eval", "--skip-ray"]) == 0
+    out = capsys.readouterr().out
+    for row in ("update dreamerv3", "checkpoint dreamerv3", "update dreamsac",
+                "checkpoint dreamsac"):
+        assert f"| {row} | yes |" in out
+    assert "4 of 4 checks passed" in out
+    if not torch.cuda.is_available():
+        assert gpu_check.main([]) == 0
+        assert capsys.readouterr().out.strip().startswith("gpu_check: CUDA is not available")

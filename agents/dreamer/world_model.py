@@ -24,6 +24,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.utils.checkpoint
 
 from .dists import Bernoulli, TwoHot, mse_sum
 from .nets import MLP, ConvDecoder, ConvEncoder
@@ -102,7 +103,14 @@ class WorldModel(nn.Module):
     # -- pieces ----------------------------------------------------------------------
     def embed(self, image: torch.Tensor) -> torch.Tensor:
         lead = image.shape[:-3]
-        return self.encoder(image.reshape(-1, *image.shape[-3:])).reshape(*lead, -1)
+        flat = image.reshape(-1, *image.shape[-3:])
+        if self.cfg.get("checkpoint_encoder") and torch.is_grad_enabled():
+            # activation checkpointing: the encoder's activations (the bulk of a large
+            # CNN's memory per frame) are recomputed in the backward, not stored
+            out = torch.utils.checkpoint.checkpoint(self.encoder, flat, use_reentrant=False)
+        else:
+            out = self.encoder(flat)
+        return out.reshape(*lead, -1)
 
     def observe(self, data: Mapping[str, torch.Tensor], embed: torch.Tensor | None = None,
                 state: State | None = None) -> tuple[State, State, torch.Tensor]:

@@ -16,7 +16,9 @@ import math
 import torch
 import torch.nn as nn
 
-from agents.dreamer.behavior import Behavior, Critic
+from agents.dreamer.behavior import Critic
+
+from .chunked import ChunkedBehavior
 
 __all__ = ["elu_mlp", "TanhNormal", "TanhActor", "EluCritic", "DreamSACBehavior"]
 
@@ -45,7 +47,11 @@ class TanhNormal:
     def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
         eps = torch.randn(self.loc.shape, generator=generator, dtype=self.loc.dtype,
                           device=self.loc.device)
-        self._u = self.loc + self.std * eps
+        return self.sample_from(eps)
+
+    def sample_from(self, eps: torch.Tensor) -> torch.Tensor:
+        """The sample for standard-normal noise ``eps`` (drawn by the caller)."""
+        self._u = self.loc + self.std * eps.to(self.loc.dtype)
         return torch.tanh(self._u)
 
     def mode(self) -> torch.Tensor:
@@ -79,8 +85,9 @@ class EluCritic(Critic):
             p.requires_grad_(False)
 
 
-class DreamSACBehavior(Behavior):
-    """The backbone's behaviour learner with §7.2.4's tanh-Gaussian actor and ELU critics."""
+class DreamSACBehavior(ChunkedBehavior):
+    """The backbone's behaviour learner with §7.2.4's tanh-Gaussian actor and ELU critics,
+    imagining in chunks of ``imag_chunk`` start states (:mod:`.chunked`)."""
 
     def build_actor(self) -> nn.Module:
         cfg = self.cfg

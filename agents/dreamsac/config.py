@@ -45,6 +45,11 @@ DEFAULTS.update({
     "exploration": "symmetry", "t_anneal": None, "t_anneal_reference": 2_000_000,
     # --- behaviour (§7.2.4, Eq. 6)
     "ac_units": 256, "ac_layers": 4, "lambda_s": 0.01,
+    # --- memory (issue 14; bench/README.md, "Memory at the paper preset"): the same
+    # gradients, computed in pieces. imag_chunk: start states imagined with a graph at
+    # once (None: all; agents/dreamsac/chunked.py); checkpoint_encoder: the ResNet
+    # trunk's activations are recomputed in the backward instead of stored.
+    "imag_chunk": None, "checkpoint_encoder": False,
 })
 
 _TINY = dict(base.PRESETS["tiny"])
@@ -62,7 +67,8 @@ _PAPER.update({"resnet_width": 64, "resnet_stages": 2, "slot_in": 128, "num_slot
                "slot_dim": 128, "slot_iters": 3, "slot_mlp": 256, "ham_width": 128,
                "ham_layers": 4, "ham_heads": 4, "ham_rbf": 16, "ham_separable": False,
                "ac_units": 256,
-               "ac_layers": 4, "vr_frames": 50})
+               "ac_layers": 4, "vr_frames": 50, "imag_chunk": 128,
+               "checkpoint_encoder": True})
 PRESETS: dict[str, dict[str, Any]] = {"tiny": _TINY, "small": _SMALL, "paper": _PAPER}
 BUDGETS = dict(base.BUDGETS)
 

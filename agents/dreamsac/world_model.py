@@ -29,6 +29,7 @@ trains H_phi, g_phi and σ only; L_rep = KL[q || sg(p)] trains the encoder only 
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Mapping
 
 import torch
@@ -45,6 +46,27 @@ __all__ = ["gaussian_kl", "SlotHamiltonianDynamics", "SlotDecoder", "ViewpointLo
            "make_trunk"]
 
 State = dict[str, torch.Tensor]
+
+
+def _fp32(x):
+    if isinstance(x, torch.Tensor):
+        return x.float() if x.is_floating_point() else x
+    if isinstance(x, dict):
+        return {k: _fp32(v) for k, v in x.items()}
+    return x
+
+
+def full_precision(method):
+    """The Hamiltonian in fp32 whatever the ``precision`` (bf16 autocast stops here)."""
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        device = self.initial_deter.device.type
+        if not torch.is_autocast_enabled(device):
+            return method(self, *args, **kwargs)
+        with torch.autocast(device_type=device, enabled=False):
+            return method(self, *[_fp32(a) for a in args],
+                          **{k: _fp32(v) for k, v in kwargs.items()})
+    return wrapper
 
 
 def gaussian_kl(m1, s1, m2, s2) -> torch.Tensor:
@@ -113,6 +135,7 @@ class SlotHamiltonianDynamics(nn.Module):
         z = state["z"]
         return z[..., :self.d], z[..., self.d:]
 
+    @full_precision
     def energy(self, state: State) -> torch.Tensor:
         return self.ham.energy(*self.qp(state))
 
@@ -179,6 +202,7 @@ class SlotHamiltonianDynamics(nn.Module):
         kv = self.slot_attn.keys_values(self._locs(embed))
         return self._posterior(state, state["deter"], kv, sample=False)["mean"]
 
+    @full_precision
     def prior_from(self, z: torch.Tensor, action: torch.Tensor, integrator: str | None = None,
                    create_graph: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Prior (mean, std) of the next Z from Z ``[..., N, S]`` and action ``[..., A]``."""
@@ -238,6 +262,7 @@ class SlotHamiltonianDynamics(nn.Module):
         computes at its end point is valid at the next step's start."""
         return integrator == "leapfrog" and self.ham.separable and not self.imag_noise
 
+    @full_precision
     def imagine_start(self, state: State) -> State:
         """Imagination's start states, with the leapfrog cache at their q (computed here
         instead of in the first step, so the start state holds its potential too)."""
@@ -252,6 +277,7 @@ class SlotHamiltonianDynamics(nn.Module):
         # the tensors (stacked along the trajectory) and the cache itself (carried only)
         return {"potential": cache.V, "potential_grad": cache.dVdq, "leapfrog": cache}
 
+    @full_precision
     def img_step(self, state: State, action: torch.Tensor, integrator: str | None = None
                  ) -> State:
         """One imagined step. With a separable H and leapfrog, what is known at the new q
@@ -293,6 +319,7 @@ class SlotHamiltonianDynamics(nn.Module):
     def imagine_step(self, state: State, action: torch.Tensor) -> State:
         return self.img_step(state, action, self.imag_integrator)
 
+    @full_precision
     def trajectory_energy(self, state: State) -> torch.Tensor:
         """H_phi along an imagined trajectory ``[H+1, N, ...]``, reusing the potential the
         integrator computed at every point (no second pass of V). Same value, and the same
@@ -364,7 +391,7 @@ class ViewpointLoss(nn.Module):
         if self.scale == 0 or not any(p.requires_grad for p in wm.encoder.parameters()):
             return torch.zeros((), device=data["image"].device), {}
         a, b = self.views(data["image"])
-        za = wm.dynamics.encode_frames(wm.encoder(a)).flatten(1)
-        zb = wm.dynamics.encode_frames(wm.encoder(b)).flatten(1)
+        za = wm.dynamics.encode_frames(wm.embed(a)).flatten(1)
+        zb = wm.dynamics.encode_frames(wm.embed(b)).flatten(1)
         loss = info_nce(za, zb, self.tau)
         return self.scale * loss, {"vr_loss": loss.detach()}

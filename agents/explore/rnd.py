@@ -25,7 +25,12 @@ __all__ = ["RunningMeanStd", "RND"]
 
 
 class RunningMeanStd(nn.Module):
-    """Running mean and (population) variance of a stream of batches, exact merge (Chan)."""
+    """Running mean and (population) variance of a stream of batches, exact merge (Chan).
+
+    ``frozen`` (set by a caller that evaluates a reward twice, e.g. DreamSAC's chunked
+    imagination) makes :meth:`update` a no-op."""
+
+    frozen = False
 
     def __init__(self, shape: tuple[int, ...] = (), eps: float = 1e-8):
         super().__init__()
@@ -40,7 +45,7 @@ class RunningMeanStd(nn.Module):
         # of a 512-image batch cost 0.17 CPU-s); the running merge is in float64
         x = x.detach().reshape(-1, self.mean.numel())
         n = x.shape[0]
-        if n == 0:
+        if n == 0 or self.frozen:
             return
         b_mean32 = x.mean(0)
         b_var = ((x - b_mean32) ** 2).mean(0).to(torch.float64).reshape(self.mean.shape)
