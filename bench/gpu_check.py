@@ -2,7 +2,8 @@
 
 On a CUDA machine (≈ 8 minutes on one H100), each row of one table is a check:
 
-- ``update <agent>`` — each agent at the ``paper`` preset (batch 50 × 64): 1 warm-up and
+- ``update <agent>`` — each agent at the ``paper`` preset (batch 50 × 64), a whole
+  ``scratch`` update (world model, imagination, actor, critic): 1 warm-up and
   5 timed updates; s/update and peak ``torch.cuda.max_memory_allocated``. The warm-up runs
   under :class:`agents.dreamer.discipline.DeviceDiscipline`: any host sync, CPU-made tensor
   or cross-device generator inside the update fails the row.
@@ -65,17 +66,16 @@ def _sync(device: torch.device) -> None:
 
 def check_updates(name: str, preset: str, device: str, updates: int, tmp: str) -> list[dict]:
     from agents.dreamer.discipline import DeviceDiscipline
-    from ood_suite.evaluator.agent import PRETRAIN
+    from ood_suite.evaluator.agent import SCRATCH
     agent = _agent(name, preset, device)
     dev = agent.device
-    agent.begin_phase(PRETRAIN)
+    agent.begin_phase(SCRATCH)          # the whole update: world model, actor, critic
     batch = _batch(agent.cfg["batch_size"], agent.cfg["seq_len"])
-    batch.pop("reward")
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats(dev)
     from agents.dreamer.agent import host_metrics
     with DeviceDiscipline(dev) as watch:          # warm-up: the update itself, watched
-        warm = agent._update(batch, PRETRAIN)
+        warm = agent._update(batch, SCRATCH)
     host_metrics(warm)                            # train()'s one sync, after the update
     _sync(dev)
     t0 = time.perf_counter()
@@ -96,7 +96,7 @@ def check_updates(name: str, preset: str, device: str, updates: int, tmp: str) -
     agent.save(path)
     fresh = _agent(name, preset, device, seed=7)
     fresh.load(path)
-    fresh.resume_phase(PRETRAIN)
+    fresh.resume_phase(SCRATCH)
     same_gen = torch.equal(fresh.generator.get_state(), agent.generator.get_state())
     same_params = all(torch.equal(a, b) for a, b in zip(agent.wm.state_dict().values(),
                                                        fresh.wm.state_dict().values()))

@@ -56,12 +56,14 @@ _TINY = dict(base.PRESETS["tiny"])
 _TINY.update({"resnet_width": 8, "resnet_stages": 2, "slot_in": 16, "num_slots": 3,
               "slot_dim": 16, "slot_iters": 3, "slot_mlp": 16, "ham_width": 16,
               "ham_layers": 1, "ham_heads": 2, "ham_rbf": 4, "ham_separable": False,
-              "ac_units": 16, "ac_layers": 1, "vr_frames": 4})
+              "ac_units": 16, "ac_layers": 1, "vr_frames": 4, "imag_chunk": None,
+              "checkpoint_encoder": False})
 _SMALL = dict(base.PRESETS["small"])
 _SMALL.update({"resnet_width": 16, "resnet_stages": 2, "slot_in": 64, "num_slots": 6,
                "slot_dim": 128, "slot_iters": 3, "slot_mlp": 128, "ham_width": 32,
                "ham_layers": 1, "ham_heads": 4, "ham_rbf": 8, "ham_separable": True,
-               "ac_units": 256, "ac_layers": 2, "vr_frames": 16})
+               "ac_units": 256, "ac_layers": 2, "vr_frames": 16, "imag_chunk": None,
+               "checkpoint_encoder": False})
 _PAPER = dict(base.PRESETS["paper"])
 _PAPER.update({"resnet_width": 64, "resnet_stages": 2, "slot_in": 128, "num_slots": 6,
                "slot_dim": 128, "slot_iters": 3, "slot_mlp": 256, "ham_width": 128,
