@@ -48,24 +48,32 @@ DEFAULTS.update({
     "intr_source": "real",        # Algorithm 1 l. 6–8; "imagined": |ΔH| along the rollout
     # --- behaviour (§7.2.4, Eq. 6)
     "ac_units": 256, "ac_layers": 4, "lambda_s": 0.01,
+    # --- memory (issue 14; bench/README.md, "Memory at the paper preset"): the same
+    # gradients, computed in pieces. imag_chunk: start states imagined with a graph at
+    # once (None: all; agents/dreamsac/chunked.py); checkpoint_encoder: the ResNet
+    # trunk's activations are recomputed in the backward instead of stored.
+    "imag_chunk": None, "checkpoint_encoder": False,
 })
 
 _TINY = dict(base.PRESETS["tiny"])
 _TINY.update({"resnet_width": 8, "resnet_stages": 2, "slot_in": 16, "num_slots": 3,
               "slot_dim": 16, "slot_iters": 3, "slot_mlp": 16, "ham_width": 16,
               "ham_layers": 1, "ham_heads": 2, "ham_rbf": 4, "ham_separable": False,
-              "ac_units": 16, "ac_layers": 1, "vr_frames": 4})
+              "ac_units": 16, "ac_layers": 1, "vr_frames": 4, "imag_chunk": None,
+              "checkpoint_encoder": False})
 _SMALL = dict(base.PRESETS["small"])
 _SMALL.update({"resnet_width": 16, "resnet_stages": 2, "slot_in": 64, "num_slots": 6,
                "slot_dim": 128, "slot_iters": 3, "slot_mlp": 128, "ham_width": 32,
                "ham_layers": 1, "ham_heads": 4, "ham_rbf": 8, "ham_separable": True,
-               "ac_units": 256, "ac_layers": 2, "vr_frames": 16})
+               "ac_units": 256, "ac_layers": 2, "vr_frames": 16, "imag_chunk": None,
+               "checkpoint_encoder": False})
 _PAPER = dict(base.PRESETS["paper"])
 _PAPER.update({"resnet_width": 64, "resnet_stages": 2, "slot_in": 128, "num_slots": 6,
                "slot_dim": 128, "slot_iters": 3, "slot_mlp": 256, "ham_width": 128,
                "ham_layers": 4, "ham_heads": 4, "ham_rbf": 16, "ham_separable": False,
                "ac_units": 256,
-               "ac_layers": 4, "vr_frames": 50})
+               "ac_layers": 4, "vr_frames": 50, "imag_chunk": 128,
+               "checkpoint_encoder": True})
 PRESETS: dict[str, dict[str, Any]] = {"tiny": _TINY, "small": _SMALL, "paper": _PAPER}
 BUDGETS = dict(base.BUDGETS)
 

@@ -31,6 +31,7 @@ L_rep = KL[q || sg(p)] trains the encoder only.
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Mapping
 
 import torch
@@ -47,6 +48,27 @@ __all__ = ["gaussian_kl", "SlotHamiltonianDynamics", "SlotDecoder", "ViewpointLo
            "make_trunk"]
 
 State = dict[str, torch.Tensor]
+
+
+def _fp32(x):
+    if isinstance(x, torch.Tensor):
+        return x.float() if x.is_floating_point() else x
+    if isinstance(x, dict):
+        return {k: _fp32(v) for k, v in x.items()}
+    return x
+
+
+def full_precision(method):
+    """The Hamiltonian in fp32 whatever the ``precision`` (bf16 autocast stops here)."""
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        device = self.initial_deter.device.type
+        if not torch.is_autocast_enabled(device):
+            return method(self, *args, **kwargs)
+        with torch.autocast(device_type=device, enabled=False):
+            return method(self, *[_fp32(a) for a in args],
+                          **{k: _fp32(v) for k, v in kwargs.items()})
+    return wrapper
 
 
 def gaussian_kl(m1, s1, m2, s2) -> torch.Tensor:
@@ -115,6 +137,7 @@ class SlotHamiltonianDynamics(nn.Module):
         z = state["z"]
         return z[..., :self.d], z[..., self.d:]
 
+    @full_precision
     def energy(self, state: State) -> torch.Tensor:
         return self.ham.energy(*self.qp(state))
 
@@ -152,8 +175,9 @@ class SlotHamiltonianDynamics(nn.Module):
         x = self.gru_in(torch.cat([state["z"].flatten(-2), action], -1))
         return self.gru(x, state["deter"])
 
-    def _reset(self, state: State, action: torch.Tensor, is_first: torch.Tensor):
-        if not bool(is_first.any()):
+    def _reset(self, state: State, action: torch.Tensor, is_first: torch.Tensor,
+               any_first: bool | None = None):
+        if not (bool(is_first.any()) if any_first is None else any_first):
             return state, action
         init = self.initial(is_first.shape[0])
         m = is_first.to(torch.bool).view(-1, 1)
@@ -180,6 +204,7 @@ class SlotHamiltonianDynamics(nn.Module):
         kv = self.slot_attn.keys_values(self._locs(embed))
         return self._posterior(state, state["deter"], kv, sample=False)["mean"]
 
+    @full_precision
     def prior_from(self, z: torch.Tensor, action: torch.Tensor, integrator: str | None = None,
                    create_graph: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Prior (mean, std) of the next Z from Z ``[..., N, S]`` and action ``[..., A]``."""
@@ -197,9 +222,12 @@ class SlotHamiltonianDynamics(nn.Module):
         return self._posterior(state, deter, kv, sample)
 
     def observe(self, embed: torch.Tensor, prev_action: torch.Tensor, is_first: torch.Tensor,
-                state: State | None = None) -> tuple[State, State]:
+                state: State | None = None, first_steps: list[bool] | None = None
+                ) -> tuple[State, State]:
         b, t = embed.shape[:2]
         fresh = state is None
+        if first_steps is None:      # one device sync for the sequence, not one per step
+            first_steps = is_first.any(0).tolist()
         if fresh:
             state = self.initial(b)
         k_all, v_all = self.slot_attn.keys_values(self._locs(embed))    # all frames at once
@@ -207,7 +235,7 @@ class SlotHamiltonianDynamics(nn.Module):
         posts = []
         z0 = state["z"]
         for i in range(t):
-            state, act = self._reset(state, prev_action[:, i], is_first[:, i])
+            state, act = self._reset(state, prev_action[:, i], is_first[:, i], first_steps[i])
             deter = self._recur(state, act)
             state = self._posterior(state, deter, (ks[i], vs[i]), sample=True)
             posts.append(state)
@@ -237,6 +265,7 @@ class SlotHamiltonianDynamics(nn.Module):
         computes at its end point is valid at the next step's start."""
         return integrator == "leapfrog" and self.ham.separable and not self.imag_noise
 
+    @full_precision
     def imagine_start(self, state: State) -> State:
         """Imagination's start states, with the leapfrog cache at their q (computed here
         instead of in the first step, so the start state holds its potential too)."""
@@ -251,6 +280,7 @@ class SlotHamiltonianDynamics(nn.Module):
         # the tensors (stacked along the trajectory) and the cache itself (carried only)
         return {"potential": cache.V, "potential_grad": cache.dVdq, "leapfrog": cache}
 
+    @full_precision
     def img_step(self, state: State, action: torch.Tensor, integrator: str | None = None
                  ) -> State:
         """One imagined step. With a separable H and leapfrog, what is known at the new q
@@ -292,6 +322,7 @@ class SlotHamiltonianDynamics(nn.Module):
     def imagine_step(self, state: State, action: torch.Tensor) -> State:
         return self.img_step(state, action, self.imag_integrator)
 
+    @full_precision
     def trajectory_energy(self, state: State) -> torch.Tensor:
         """H_phi along an imagined trajectory ``[H+1, N, ...]``, reusing the potential the
         integrator computed at every point (no second pass of V). Same value, and the same
@@ -346,20 +377,24 @@ class ViewpointLoss(nn.Module):
         self.scale, self.tau = cfg["vr_scale"], cfg["tau"]
         self.frames = cfg["vr_frames"] or cfg["batch_size"]
         self.augment = ViewAugment(image_size)
-        self.generator: torch.Generator | None = None
+        self.generator: torch.Generator | None = None       # the agent's (device) generator
+        # kornia needs its seeds on the host: a CPU generator (the agent's, checkpointed)
+        self.host_generator: torch.Generator | None = None
 
     def views(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         flat = image.reshape(-1, *image.shape[-3:])
         k = min(self.frames, flat.shape[0])
         idx = torch.randperm(flat.shape[0], generator=self.generator, device=flat.device)[:k]
         x = flat[idx]
-        return self.augment(x, self.generator), self.augment(x, self.generator)
+        seeds = torch.randint(0, 2 ** 31 - 1, (2,), generator=self.host_generator,
+                              device="cpu").tolist()
+        return self.augment(x, seeds[0]), self.augment(x, seeds[1])
 
     def forward(self, wm, data, embed, post) -> tuple[torch.Tensor, dict[str, float]]:
         if self.scale == 0 or not any(p.requires_grad for p in wm.encoder.parameters()):
             return torch.zeros((), device=data["image"].device), {}
         a, b = self.views(data["image"])
-        za = wm.dynamics.encode_frames(wm.encoder(a)).flatten(1)
-        zb = wm.dynamics.encode_frames(wm.encoder(b)).flatten(1)
+        za = wm.dynamics.encode_frames(wm.embed(a)).flatten(1)
+        zb = wm.dynamics.encode_frames(wm.embed(b)).flatten(1)
         loss = info_nce(za, zb, self.tau)
-        return self.scale * loss, {"vr_loss": loss.item()}
+        return self.scale * loss, {"vr_loss": loss.detach()}
