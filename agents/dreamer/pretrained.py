@@ -13,7 +13,6 @@ content: the job config carries its SHA-256 (``weights_sha256``).
 """
 from __future__ import annotations
 
-import hashlib
 import os
 from importlib import resources
 from typing import Any, Mapping
@@ -23,6 +22,7 @@ import numpy as np
 import torch
 
 from ood_suite.evaluator.agent import Agent
+from ood_suite.evaluator.replay import sha256_file
 
 from .weights import WeightsError, load_policy
 
@@ -48,11 +48,6 @@ def resolve_weights(value: Any) -> str:
                        f"the package's agents/weights/)")
 
 
-def _sha256(path: str) -> str:
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
-
-
 class Pretrained(Agent):
     """A frozen DreamerV3-family policy loaded from a weights file (--set weights=PATH)."""
 
@@ -72,7 +67,7 @@ class Pretrained(Agent):
         config then carries the file's SHA-256, so results key on its content."""
         path = resolve_weights(config.get("weights"))
         load_policy(path)
-        return {**config, "weights_sha256": _sha256(path)}
+        return {**config, "weights_sha256": sha256_file(path)}
 
     def __init__(self, observation_space: gym.Space, action_space: gym.spaces.Box,
                  config: Mapping[str, Any] | None = None, seed: int = 0):
@@ -83,7 +78,7 @@ class Pretrained(Agent):
         self.device = torch.device(dev)
         path = resolve_weights(self.config.get("weights"))
         sha = self.config.get("weights_sha256")
-        if sha is not None and _sha256(path) != sha:
+        if sha is not None and sha256_file(path) != sha:
             raise WeightsError(f"{path} changed since the job was planned (SHA-256 "
                                f"differs from the job config's)")
         self.net, self.header = load_policy(path, self.device)

@@ -34,7 +34,6 @@ Command line (the export of a finished job, with the command and commit that mad
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import re
@@ -44,6 +43,8 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 import torch.nn as nn
+
+from ood_suite.evaluator.replay import sha256_file
 
 from .behavior import Actor
 from .nets import ConvEncoder
@@ -129,7 +130,7 @@ def _newest_checkpoint(job_dir: str) -> str:
             with open(os.path.join(path, "MANIFEST.json")) as f:
                 size, sha = json.load(f)["files"]["agent"]
             agent = os.path.join(path, "agent")
-            if os.path.getsize(agent) == size and _sha256(agent) == sha:
+            if os.path.getsize(agent) == size and sha256_file(agent) == sha:
                 return path
         except (OSError, ValueError, KeyError, TypeError):
             pass
@@ -187,14 +188,6 @@ def _torch_load(path: str) -> Any:
                            f"({type(e).__name__}: {_one_line(e, 160)})") from None
 
 
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _sub_state(state: Mapping[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
     return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
 
@@ -227,7 +220,7 @@ def export_policy(source: str, out: str, *, command: str, commit: str,
     action_dim = int(head.shape[0]) // 2      # the actor outputs a mean and a std per action
     prov = {**{"agent": name}, **{k: v for k, v in facts.items() if v is not None},
             **{k: v for k, v in provenance.items() if v is not None}}
-    prov.update(command=str(command), commit=str(commit), source_sha256=_sha256(path))
+    prov.update(command=str(command), commit=str(commit), source_sha256=sha256_file(path))
     missing = [k for k in ("agent", "agent_version", "env", "budget", "seed", "env_steps")
                if k not in prov]
     if missing:

@@ -137,9 +137,11 @@ def parse_overrides(items: list[str] | None) -> tuple[tuple[str, Any], ...]:
     return tuple(out)
 
 
-def resolve_config(agent_cls: type, budget: str, overrides: tuple[tuple[str, Any], ...] = ()
-                   ) -> dict[str, Any]:
-    """Budget < agent's ``default_config(budget)`` < command-line overrides."""
+def resolve_config(agent_cls: type, budget: str, overrides: tuple[tuple[str, Any], ...] = (),
+                   *, prepare: bool = True) -> dict[str, Any]:
+    """Budget < agent's ``default_config(budget)`` < command-line overrides (then the
+    agent's ``prepare_config``, unless ``prepare`` is False: the bare defaults a job's key
+    is measured against)."""
     cfg = B.budget(budget)
     agent_cfg = dict(agent_cls.default_config(budget) or {})
     bad = sorted(set(agent_cfg) & set(B.PROTOCOL_FIELDS))
@@ -162,10 +164,10 @@ def resolve_config(agent_cls: type, budget: str, overrides: tuple[tuple[str, Any
         cfg = B.validate(cfg)
     except B.BudgetError as e:
         raise ConfigError(str(e)) from None
-    prepare = getattr(agent_cls, "prepare_config", None)
-    if prepare is not None:
+    hook = getattr(agent_cls, "prepare_config", None) if prepare else None
+    if hook is not None:
         try:
-            cfg = dict(prepare(cfg))
+            cfg = dict(hook(cfg))
         except ValueError as e:  # e.g. a missing weights file: a usage error, not a job's
             raise ConfigError(f"agent {agent_cls.__name__}: {e}") from None
     if cfg["obs_mode"] not in ("pixels", "state", "both"):
@@ -279,7 +281,7 @@ def resolve(spec: JobSpec, agent_cls: type | None = None) -> Job:
         raise ConfigError(f"seed {spec.seed!r}: expected an integer >= 0")
     config = resolve_config(agent_cls, spec.budget, spec.overrides)
     stages = tuple(plan(protocol, spec.env_id, config))
-    defaults = resolve_config(agent_cls, spec.budget)
+    defaults = resolve_config(agent_cls, spec.budget, prepare=False)
     chash = digest({"config": hashed_config(config, defaults), "stages": [s.as_dict() for s in stages],
                     "agent_target": target})
     return Job(spec, target, protocol, config, stages, code_version(agent_cls), chash)
