@@ -157,14 +157,15 @@ def banner(budget: str, tasks, seeds, render_only=(), *, overrides=(), commit="u
                         "evaluation episodes) checks that the pipeline runs end to end; it "
                         "does not train agents to the paper's level." if budget == "smoke"
                         else "is far below the paper's (Table 7: 2·10⁶ + 5·10⁵ steps).")
-                     + " The paper's printed values sit in their own 'paper' columns; they "
-                       "are never ours.")
+                     + " Where a table shows the paper's printed values, they sit in their "
+                       "own 'paper' columns; they are never ours.")
     if overrides:
         lines.append(f"> **Overrides:** {R.fmt_overrides(overrides)} for every job: not the "
                      f"plain `{budget}` budget (they change the job keys).")
     if tasks:
-        lines.append(f"> **Subset:** Table 2 and its aggregates cover only the OOD envs of "
-                     f"{', '.join(tasks)} — not every env of the catalog.")
+        lines.append(f"> **Subset:** the tables with task rows (Table 2, gap) and their "
+                     f"aggregates cover only the envs of {', '.join(tasks)} — not every env "
+                     f"of the catalog.")
     if render_only:
         lines.append(f"> **Not run in this invocation:** {', '.join(render_only)} rendered "
                      f"from what the results store already held (their other cells read "

@@ -150,7 +150,7 @@ def render(ctx: Context, resolved) -> R.TableOutput:
              f"(the oracle trains one model per target). Agents: "
              + "; ".join(describe_cells(resolved, ctx.extra)) + ".",
              protocol_ambiguity(with_paper=False), camera_note(resolved)]
-    md = (R.header(TITLE, ctx.budget, ctx.seeds, extra, ctx.extra) + "\n"
+    md = (R.header(TITLE, ctx.budget, ctx.seeds, extra, ctx.extra, paper=False) + "\n"
           + "#### Score\n\n" + R.markdown_table(headers, absolute)
           + "\n\n#### Retention: score on the shifted env / score on the task's Train env "
             "(per training seed, same agent and protocol; 1 = no gap)\n\n" + R.markdown_table(headers, kept) + "\n\n")

@@ -93,7 +93,8 @@ def fmt_overrides(overrides: Sequence[tuple[str, Any]]) -> str:
 
 
 def header(title: str, budget: str, seeds: Sequence[int], extra: Sequence[str] = (),
-           overrides: Sequence[tuple[str, Any]] = (), ours: str | None = None) -> str:
+           overrides: Sequence[tuple[str, Any]] = (), ours: str | None = None,
+           paper: bool = True) -> str:
     """``overrides``: the ``--set`` ones (every job); ``ours``: what our numbers are, when
     they are not a mean over ``seeds`` with an interval."""
     ov = fmt_overrides(overrides)
@@ -105,8 +106,9 @@ def header(title: str, budget: str, seeds: Sequence[int], extra: Sequence[str] =
         head += (interval_caveat(len(seeds)) + " ") if interval_caveat(len(seeds)) else ""
     else:
         head += f".** Ours: {ours} "
-    head += ("Paper columns: the values the DreamSAC supplementary prints "
-             "(leaderboard/paper_values.json), never ours.")
+    if paper:
+        head += ("Paper columns: the values the DreamSAC supplementary prints "
+                 "(leaderboard/paper_values.json), never ours.")
     return "\n".join([f"### {title}", "", head, *extra]) + "\n"
 
 
@@ -186,10 +188,13 @@ def grouped_bar_figure(path: str, title: str, groups: Sequence[str],
     """One group of bars per label, one bar per series (mean, interval as error bar);
     a series without a value in a group leaves its slot empty."""
     plt = _plt()
+    from matplotlib.patches import Patch
     names = list(series)
     width = 0.8 / max(len(names), 1)
     fig, ax = plt.subplots(figsize=(max(5.0, 0.25 * len(groups) * len(names) + 2.5), 3.8))
+    handles = []
     for k, name in enumerate(names):
+        color = plt.get_cmap("tab10")(k % 10)
         xs, ys, err = [], [], [[], []]
         for x, est in enumerate(series[name]):
             if est is None:
@@ -198,14 +203,15 @@ def grouped_bar_figure(path: str, title: str, groups: Sequence[str],
             ys.append(est.mean)
             err[0].append(est.mean - est.lo if est.lo is not None else 0.0)
             err[1].append(est.hi - est.mean if est.hi is not None else 0.0)
-        label = name + ("" if xs else " (no result yet)")
-        ax.bar(xs, ys, width, yerr=err if xs else None, capsize=2, label=label,
-               color=plt.get_cmap("tab10")(k % 10))
+        if xs:
+            ax.bar(xs, ys, width, yerr=err, capsize=2, color=color)
+        handles.append(Patch(color=color, alpha=1.0 if xs else 0.25,
+                             label=name + ("" if xs else " (no result yet)")))
     ax.set_xticks(range(len(groups)))
     ax.set_xticklabels(groups, rotation=30, ha="right", fontsize=8)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(handles=handles, fontsize=7, ncol=2)
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=110)
