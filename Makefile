@@ -22,7 +22,8 @@ test: install
 
 # The demo: the committed trained agent (agents/weights/, README "Pretrained weights") and
 # the random agent, on WalkerWalk's Train env, a camera shift and a gravity shift: the same
-# canonical episodes for both (protocol evaluate: no learning), then the stored results.
+# canonical episodes for both (protocol evaluate: no learning), then the stored results
+# (--no-archive: the demo's own store, not mixed with the committed results/).
 # DEMO_EPISODES per env keeps it to a few minutes on 2 cores (the leaderboard uses 10); as
 # many parallel envs as episodes, so no env runs a discarded filler episode.
 DEMO_WEIGHTS ?= agents/weights/walkerwalk-oracle-cpu-s0.pt
@@ -30,7 +31,7 @@ DEMO_ENVS ?= OOD/WalkerWalk-Train-v0 OOD/WalkerWalk-UnseenView-v0 OOD/WalkerWalk
 DEMO_EPISODES ?= 3
 DEMO_RESULTS ?= runs/demo/results.sqlite
 DEMO_EVAL = $(BIN)/ood-eval --protocol evaluate --env $(DEMO_ENVS) --budget cpu --seeds 0 \
-	--results $(DEMO_RESULTS) --set eval_episodes=$(DEMO_EPISODES) num_envs=$(DEMO_EPISODES)
+	--results $(DEMO_RESULTS) --no-archive --set eval_episodes=$(DEMO_EPISODES) num_envs=$(DEMO_EPISODES)
 
 # checked before the install, so a missing file fails in a second, not after it
 demo-weights:
