@@ -223,10 +223,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"leaderboard: --tasks: {'unknown ' + ', '.join(bad) if bad else 'repeated'}"
                   f"; catalog tasks: {', '.join(known)}", file=sys.stderr)
             return 2
-    import shlex
+    from ood_suite.evaluator.cli import command_line
     try:
-        store = ResultsStore(results, command=shlex.join(
-            ["python", "-m", "leaderboard", *(argv if argv is not None else sys.argv[1:])]))
+        store = ResultsStore(results, command=command_line(
+            "python -m leaderboard", argv if argv is not None else sys.argv[1:]))
     except StoreError as e:
         print(f"leaderboard: {e}", file=sys.stderr)
         return 2
@@ -242,7 +242,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not a.no_archive:   # the store's single writer: only under its lock
         if locked:
             try:
-                import_archive(store, a.archive)
+                from ood_suite.evaluator import archive
+                archive.import_reported(store, a.archive,
+                                        lambda m: print(f"leaderboard: {m}", file=sys.stderr))
             except StoreError as e:
                 lock.release()
                 store.close()
@@ -297,17 +299,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                           commit=commit, versions=versions)
         print(f"leaderboard: wrote {lb}", file=sys.stderr)
     return 1 if failed else 0
-
-
-def import_archive(store, directory: str) -> None:
-    from ood_suite.evaluator import archive
-    n, conflicts = archive.import_into(store, directory)
-    if n:
-        print(f"leaderboard: {n} done job(s) imported from the archive {directory}/",
-              file=sys.stderr)
-    for c in conflicts:
-        print(f"leaderboard: conflicting results for one job key — {c.describe()}",
-              file=sys.stderr)
 
 
 def write_leaderboard(path: str, outs, a, seeds, log, wall_s: float, argv, *, extra=(),

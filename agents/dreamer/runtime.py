@@ -22,7 +22,7 @@ PRECISIONS = ("fp32", "bf16")
 def resolve_device(spec: str | torch.device | None) -> torch.device:
     """``"auto"``/None → cuda if available else cpu; anything else is checked, not guessed."""
     if spec is None or str(spec) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        spec = "cuda" if torch.cuda.is_available() else "cpu"
     dev = torch.device(spec)
     if dev.type == "cuda":
         if not torch.cuda.is_available():

@@ -42,6 +42,7 @@ from .augment import ViewAugment
 from .contrastive import info_nce
 from .encoder import ResNetTrunk, SlotAttention, SlotPredictor
 from . import integrators as _int
+from agents.dreamer import runtime
 from .hamiltonian import HamiltonianDynamics
 
 __all__ = ["gaussian_kl", "SlotHamiltonianDynamics", "SlotDecoder", "ViewpointLoss",
@@ -65,7 +66,7 @@ def full_precision(method):
         device = self.initial_deter.device.type
         if not torch.is_autocast_enabled(device):
             return method(self, *args, **kwargs)
-        with torch.autocast(device_type=device, enabled=False):
+        with runtime.full_precision(device):
             return method(self, *[_fp32(a) for a in args],
                           **{k: _fp32(v) for k, v in kwargs.items()})
     return wrapper

@@ -79,11 +79,10 @@ EXPLORE = "explore"
 EVAL = "eval"
 
 
-
-#: every key the evaluator itself puts in a job's config (the budget's fields, the
-#: observation mode, the env kwargs of every stage and of the target's stages only); an
-#: agent that refuses unknown config keys accepts these (its own keys come on top)
 def job_config_keys() -> frozenset[str]:
+    """Every key the evaluator itself puts in a job's config (the budget's fields, the
+    observation mode, the env kwargs of every stage and of the target's stages only): an
+    agent that refuses unknown config keys accepts these (its own keys come on top)."""
     from ood_suite.evaluator.budgets import FIELDS
     return frozenset(FIELDS) | {"obs_mode", "env_kwargs", "target_env_kwargs"}
 

@@ -278,3 +278,23 @@ def import_into(store, directory: str = DEFAULT_DIR) -> tuple[int, list[Conflict
         store.put_done(row)
         inserted += 1
     return inserted, conflicts
+
+
+def conflict_lines(conflicts: list[Conflict]) -> list[str]:
+    """What to tell the user about ``conflicts``: one line each, then what to do."""
+    if not conflicts:
+        return []
+    return ([f"conflicting results for one job key — {c.describe()}" for c in conflicts]
+            + [f"{len(conflicts)} conflicting result(s): the same job computed twice with "
+               f"different values; the first one was kept — delete the wrong one from the "
+               f"archive or the store"])
+
+
+def import_reported(store, directory: str, say) -> None:
+    """:func:`import_into`, telling ``say`` (a one-line printer) what it imported and
+    every conflict it met."""
+    n, conflicts = import_into(store, directory)
+    if n:
+        say(f"{n} done job(s) imported from the archive {directory}/")
+    for line in conflict_lines(conflicts):
+        say(line)

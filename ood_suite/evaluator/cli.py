@@ -125,17 +125,15 @@ def _archive_args(p: argparse.ArgumentParser, what: str) -> None:
 
 # -- helpers ---------------------------------------------------------------------------
 def command_line(prog: str, argv: Sequence[str]) -> str:
+    """``prog`` (as typed, e.g. ``python -m leaderboard``) and its arguments, quoted."""
     import shlex
-    return shlex.join([prog, *argv])
+    return " ".join([prog, shlex.join(argv)]) if argv else prog
 
 
 def report_conflicts(conflicts) -> None:
-    for c in conflicts:
-        _err(f"conflicting results for one job key — {c.describe()}")
-    if conflicts:
-        _err(f"{len(conflicts)} conflicting result(s): the same job computed twice with "
-             f"different values; the first one was kept — delete the wrong one from the "
-             f"archive or the store")
+    from ood_suite.evaluator.archive import conflict_lines
+    for line in conflict_lines(conflicts):
+        _err(line)
 
 
 def _err(msg: str) -> None:
@@ -361,11 +359,8 @@ def cmd_run(a: argparse.Namespace) -> int:
     try:
         if not a.no_archive:
             from ood_suite.evaluator import archive
-            n, conflicts = archive.import_into(db, a.archive)
-            if n:
-                print(f"ood-eval: {n} done job(s) imported from the archive {a.archive}/",
-                      file=sys.stderr)
-            report_conflicts(conflicts)
+            archive.import_reported(db, a.archive,
+                                    lambda m: print(f"ood-eval: {m}", file=sys.stderr))
         opts = run_options(a, runs_dir)
         try:
             workers = a.workers if a.workers is not None else (1 if a.backend == "local" else 0)

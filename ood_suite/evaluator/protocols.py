@@ -282,6 +282,6 @@ def resolve(spec: JobSpec, agent_cls: type | None = None) -> Job:
     config = resolve_config(agent_cls, spec.budget, spec.overrides)
     stages = tuple(plan(protocol, spec.env_id, config))
     defaults = resolve_config(agent_cls, spec.budget, prepare=False)
-    chash = digest({"config": hashed_config(config, defaults), "stages": [s.as_dict() for s in stages],
-                    "agent_target": target})
+    chash = digest({"config": hashed_config(config, defaults),
+                    "stages": [s.as_dict() for s in stages], "agent_target": target})
     return Job(spec, target, protocol, config, stages, code_version(agent_cls), chash)

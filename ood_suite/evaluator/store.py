@@ -212,10 +212,9 @@ class ResultsStore:
         """Store a done result made elsewhere (an archived row, see ``archive``): inserted,
         or replacing this key's running or failed row; a done row is never overwritten."""
         k = self._key_params(tuple(row[c] for c in KEY_COLUMNS))
-        cols = ("return_mean", "return_std", "success_rate", "episodes", "env_steps",
-                "updates", "wall_s")
+        cols = tuple(c for c in RESULT_COLUMNS if c not in _JSON_COLUMNS)
         blobs = {c: json.dumps(row.get(c), default=float) if row.get(c) is not None else None
-                 for c in ("metrics", "phases", "versions")}
+                 for c in RESULT_COLUMNS if c in _JSON_COLUMNS}
         config = dict(row.get("config") or {})
         if row.get("command"):
             config["command"] = row["command"]
