@@ -105,10 +105,11 @@ def main(argv: list[str] | None = None) -> int:
         if e.variant in ("Train", "DistTrain"):
             continue
         eff = measure(e.env_id, tuple(range(args.seeds)))
-        rows[e.env_id] = {**eff, "inert": is_inert(eff), "labelled": e.inert_kind}
+        inert = is_inert(eff)
+        rows[e.env_id] = {**eff, "inert": inert, "labelled": e.inert_kind}
         print(f"{e.env_id:42s} state {eff['state']:9.2e}  reward {eff['reward']:9.2e}  "
-              f"frame {eff['frame']:7.3f}  {'INERT' if is_inert(eff) else ''}"
-              f"{'' if is_inert(eff) == (e.inert_kind is not None) else '  <- label differs'}",
+              f"frame {eff['frame']:7.3f}  {'INERT' if inert else ''}"
+              f"{'' if inert == (e.inert_kind is not None) else '  <- label differs'}",
               flush=True)
     if args.json:
         with open(args.json, "w") as f:

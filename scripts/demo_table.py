@@ -13,9 +13,7 @@ import sys
 
 from ood_suite.evaluator.store import ResultsStore, format_table
 
-
-def _short(env_id: str) -> str:
-    return env_id.removeprefix("OOD/").removesuffix("-v0")
+from leaderboard.common import short_env
 
 
 def table(rows: list[dict]) -> str:
@@ -32,14 +30,14 @@ def table(rows: list[dict]) -> str:
         for env in envs:
             r = cell.get(env)
             if r is None:
-                line[_short(env)] = "-"
+                line[short_env(env)] = "-"
                 continue
             text = f"{r['return_mean']:.1f} ± {r['return_std']:.1f} ({r['episodes']} ep)"
             if base and env not in train:
                 text += f"  {r['return_mean'] / base:.0%} of Train"
-            line[_short(env)] = text
+            line[short_env(env)] = text
         out.append(line)
-    return format_table(out, ["agent"] + [_short(e) for e in envs])
+    return format_table(out, ["agent"] + [short_env(e) for e in envs])
 
 
 def main(argv: list[str] | None = None) -> int:
