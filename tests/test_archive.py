@@ -162,3 +162,22 @@ def test_only_budget_folders_are_the_archive(tmp_path):
     (tmp_path / "results").mkdir()
     (tmp_path / "results" / "dump.jsonl").write_text('{"status": "running"}\n')
     assert A.read(str(tmp_path / "results")) == ([], [])
+
+
+def test_a_row_written_under_an_older_key_rule_is_found_under_the_current_key(tmp_path):
+    # the key is derived from what a row holds: a committed result survives a change of
+    # the key rule (this hash is what an earlier rule, or a hand edit, left in the file)
+    arch = tmp_path / "results"
+    A.export(store_with(tmp_path / "a.sqlite", {(ENV_A, 0): 1.5}).rows(), str(arch))
+    [path] = list(arch.rglob("*.jsonl"))
+    row = json.loads(path.read_text())
+    job = resolve(JobSpec("random", ENV_A, "zeroshot-a", "smoke", 0, tiny()))
+    assert row["config_hash"] == job.config_hash
+    row["config_hash"] = row["config"]["config_hash"] = "0" * 16
+    path.write_text(json.dumps(row) + "\n")
+    [back], conflicts = A.read(str(arch))
+    assert conflicts == [] and back["config_hash"] == job.config_hash
+    assert back["config"]["config_hash"] == job.config_hash
+    db = ResultsStore(str(tmp_path / "b.sqlite"))
+    assert A.import_into(db, str(arch)) == (1, [])
+    assert db.get(job.key)["return_mean"] == 1.5

@@ -371,6 +371,18 @@ def test_corrupt_results_file_is_a_clear_error_and_left_alone(tmp_path, damage):
     assert p.read_bytes() == bytes(data)
 
 
+def test_a_job_key_moves_with_the_stages_it_runs_not_with_the_others():
+    # resizing the budget's pretraining must not strand the oracle's or random's results
+    def key(protocol, *over):
+        return resolve(JobSpec("random", ENV_A, protocol, "smoke", 0, tuple(over))).config_hash
+    resized = (("pretrain_steps", 2000), ("adapt_steps", 700))
+    assert key("oracle", *resized) == key("oracle")
+    assert key("evaluate", *resized, ("scratch_steps", 9)) == key("evaluate")
+    assert key("zeroshot-a", *resized) != key("zeroshot-a")
+    assert key("oracle", ("scratch_steps", 9)) != key("oracle")
+    assert key("evaluate", ("eval_episodes", 3)) != key("evaluate")
+
+
 def test_config_hash_ignores_new_defaults_and_where_a_job_runs():
     # a key hashes departures from the agent's defaults: an agent that gains a setting
     # whose default keeps its behaviour (or device="auto") keeps its stored results' keys

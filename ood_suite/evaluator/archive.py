@@ -12,6 +12,10 @@ machines and days combine with the local ones:
   store, so a job done anywhere is skipped (the key decides), and ``ood-eval results``
   shows the archive beside the store.
 
+A row's key is derived from what it holds (its config, stages and agent), not taken as
+written: reading re-keys it with the evaluator's current rule (:func:`rekeyed`), so a
+change of that rule never strands a committed result.
+
 One key, one value: a key met twice with equal values is one row; met with different
 values (a job recomputed elsewhere, which float arithmetic need not reproduce bit for
 bit) it is a :class:`Conflict` — reported, never silently resolved. The row already
@@ -165,8 +169,25 @@ def _read_file(path: str) -> list[dict[str, Any]]:
             if row["status"] != "done":
                 raise ArchiveError(f"{path}:{n}: status {row['status']!r}; the archive "
                                    f"holds done jobs only")
-            rows.append(row)
+            rows.append(rekeyed(row))
     return rows
+
+
+def rekeyed(row: dict[str, Any]) -> dict[str, Any]:
+    """``row`` with the config hash the current key rule gives what it holds; as stored
+    where the row lacks the job's config or its agent cannot be loaded here."""
+    from ood_suite.evaluator import protocols, registry
+    job = row.get("config")
+    if not isinstance(job, Mapping) or not all(k in job for k in ("config", "stages",
+                                                                    "agent_target")):
+        return row
+    try:
+        cls = registry.load(job["agent_target"])
+        chash = protocols.config_hash(cls, row["budget"], job["config"], job["stages"],
+                                      job["agent_target"])
+    except (registry.AgentNotFound, ValueError):     # ConfigError is a ValueError
+        return row
+    return {**row, "config_hash": chash, "config": {**job, "config_hash": chash}}
 
 
 def read(directory: str = DEFAULT_DIR) -> tuple[list[dict[str, Any]], list[Conflict]]:

@@ -67,6 +67,9 @@ ALIASES = {"zeroshot": "zeroshot-a", "fewshot": "fewshot-b", "scratch": "oracle"
 
 _STEPS_FIELD = {PRETRAIN: "pretrain_steps", ADAPT_A: "adapt_steps", ADAPT_B: "adapt_steps",
                 SCRATCH: "scratch_steps", EVALUATE: "eval_episodes"}
+#: budget fields a job uses only as the lengths of its stages (which its key holds): the
+#: oracle's key does not move when the budget's pretraining is resized, nor random's
+STAGE_FIELDS = tuple(dict.fromkeys(_STEPS_FIELD.values()))
 
 
 class ConfigError(ValueError):
@@ -186,18 +189,31 @@ RUNTIME_AGENT_KEYS = ("device", "threads")
 
 def hashed_config(config: Mapping[str, Any],
                   defaults: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The part of a config that identifies a job's results.
+    """The part of a config that identifies a job's results (beside its stages).
 
-    Runtime fields are dropped. With ``defaults`` (the agent's resolved config for the
-    budget, no overrides), agent settings equal to their default are dropped too: the
-    defaults are the agent's code, which its ``version`` identifies, so a setting added
-    with a behaviour-preserving default (or ``device="auto"``) keeps every stored
-    result's key. The budget's own fields are always kept: a budget whose numbers change
-    makes other results under the same name.
+    Runtime fields are dropped, and the stage lengths (:data:`STAGE_FIELDS`: the key holds
+    the stages the job runs, so a phase it does not run cannot move it). With
+    ``defaults`` (the agent's resolved config for the budget, no overrides), agent
+    settings equal to their default are dropped too: the defaults are the agent's code,
+    which its ``version`` identifies, so a setting added with a behaviour-preserving
+    default (or ``device="auto"``) keeps every stored result's key. The budget's other
+    fields are always kept: a budget whose numbers change makes other results under the
+    same name.
     """
     return {k: v for k, v in config.items()
             if k not in B.RUNTIME_FIELDS and k not in RUNTIME_AGENT_KEYS
+            and k not in STAGE_FIELDS
             and (defaults is None or k in B.FIELDS or k not in defaults or defaults[k] != v)}
+
+
+def config_hash(agent_cls: type, budget: str, config: Mapping[str, Any],
+                stages: list[Mapping[str, Any]], target: str) -> str:
+    """A job's key from what it computes: its config against the agent's defaults for the
+    budget, its stages and the agent's import path (archived rows are re-keyed with it,
+    so a change of this rule never strands a committed result)."""
+    defaults = resolve_config(agent_cls, budget, prepare=False)
+    return digest({"config": hashed_config(config, defaults), "stages": list(stages),
+                   "agent_target": target})
 
 
 def digest(obj: Any, n: int = 16) -> str:
@@ -281,7 +297,5 @@ def resolve(spec: JobSpec, agent_cls: type | None = None) -> Job:
         raise ConfigError(f"seed {spec.seed!r}: expected an integer >= 0")
     config = resolve_config(agent_cls, spec.budget, spec.overrides)
     stages = tuple(plan(protocol, spec.env_id, config))
-    defaults = resolve_config(agent_cls, spec.budget, prepare=False)
-    chash = digest({"config": hashed_config(config, defaults),
-                    "stages": [s.as_dict() for s in stages], "agent_target": target})
+    chash = config_hash(agent_cls, spec.budget, config, [s.as_dict() for s in stages], target)
     return Job(spec, target, protocol, config, stages, code_version(agent_cls), chash)
