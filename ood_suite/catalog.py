@@ -269,9 +269,21 @@ def env_ids(task: str | None = None, variant: str | None = None) -> list[str]:
             if (task is None or e.task == task) and (variant is None or e.variant == variant)]
 
 
+def split_module(env_id: str) -> tuple[str | None, str]:
+    """(module, ID) of Gymnasium's ``module:ID`` spelling (``gym.make("ood_suite:OOD/...")``
+    imports the module, then makes the ID); (None, ID) for a bare ID."""
+    module, sep, bare = env_id.partition(":")
+    return (module, bare) if sep else (None, env_id)
+
+
+def bare_id(env_id: str) -> str:
+    """``env_id`` without a module prefix: ``ood_suite:OOD/X`` and ``OOD/X`` are one env."""
+    return split_module(env_id)[1]
+
+
 def entry(env_id: str) -> Entry:
     """Catalog entry of an ID (``ood_suite:`` prefix allowed); KeyError with suggestions."""
-    env_id = env_id.split(":", 1)[-1]
+    env_id = bare_id(env_id)
     try:
         return _BY_ID[env_id]
     except KeyError:

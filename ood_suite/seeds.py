@@ -5,6 +5,8 @@ import zlib
 
 import numpy as np
 
+from ood_suite import catalog
+
 # Changing this changes every published number: it is part of the protocol (v0).
 _PROTOCOL_SALT = 20260101
 
@@ -12,7 +14,6 @@ _PROTOCOL_SALT = 20260101
 def _check_known(env_id: str) -> None:
     """Seeds of a mistyped ID would be valid-looking seeds of no env: refuse them. An OOD
     ID must be in the catalog; another (a user's own env) must be registered with Gymnasium."""
-    from ood_suite import catalog
     if env_id.startswith(catalog.NAMESPACE + "/"):
         catalog.entry(env_id)   # KeyError with the nearest IDs
         return
@@ -33,7 +34,7 @@ def eval_seeds(env_id: str, n: int = 10) -> list[int]:
     """
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
-    env_id = env_id.split(":", 1)[-1]
+    env_id = catalog.bare_id(env_id)
     _check_known(env_id)
     entropy = [_PROTOCOL_SALT, zlib.crc32(env_id.encode())]
     state = np.random.SeedSequence(entropy).generate_state(n, dtype=np.uint32)

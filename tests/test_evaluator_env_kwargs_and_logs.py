@@ -36,6 +36,9 @@ def test_both_spellings_of_a_suite_env_are_one_job():
     bare, prefixed = _job(), _job(env=f"ood_suite:{ENV_B}")
     assert prefixed.spec.env_id == ENV_B and prefixed.key == bare.key
     assert prefixed.dirname == bare.dirname
+    # another module's prefix stays: the job must import that module to make the env
+    other = _job(env=f"ood_suite.envs:{ENV_B}", protocol="evaluate")
+    assert other.spec.env_id == f"ood_suite.envs:{ENV_B}" and other.key != bare.key
 
 
 def _tensorboard_steps(job_dir: str) -> dict[str, list[int]]:

@@ -184,6 +184,15 @@ def test_eval_seeds_ignore_the_module_prefix():
     assert s == [int(v) for v in state]
 
 
+def test_the_module_prefix_is_split_at_its_first_colon():
+    from ood_suite.catalog import bare_id, split_module
+    assert split_module("ood_suite:OOD/WalkerWalk-Train-v0") == ("ood_suite",
+                                                                 "OOD/WalkerWalk-Train-v0")
+    assert split_module("OOD/WalkerWalk-Train-v0") == (None, "OOD/WalkerWalk-Train-v0")
+    assert split_module("pkg.mod:Env-v0") == ("pkg.mod", "Env-v0")
+    assert bare_id("ood_suite:OOD/WalkerWalk-Train-v0") == bare_id("OOD/WalkerWalk-Train-v0")
+
+
 # ---- bad input: a clear error, never a silent wrong env -------------------------------
 def test_unknown_id_suggests_near_ones():
     with pytest.raises(gym.error.NameNotFound, match="ReacherHard-Train"):

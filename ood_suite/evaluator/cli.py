@@ -143,10 +143,9 @@ def _err(msg: str) -> None:
 def check_env_id(env_id: str) -> None:
     """UsageError unless ``env_id`` is a registered Gymnasium ID."""
     import gymnasium as gym
-    import ood_suite  # noqa: F401  (registers the suite's IDs)
-    bare = env_id
-    if ":" in env_id:
-        module, bare = env_id.split(":", 1)
+    from ood_suite.catalog import split_module   # (importing it registers the suite's IDs)
+    module, bare = split_module(env_id)
+    if module is not None:
         try:
             importlib.import_module(module)
         except Exception as e:

@@ -31,6 +31,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
+from ood_suite import catalog
 from ood_suite.evaluator import budgets as B
 from ood_suite.evaluator.agent import (ADAPT_A, ADAPT_B, EVALUATE, PRETRAIN, SCRATCH)
 
@@ -83,10 +84,6 @@ def canonical_protocol(name: str) -> str:
 
 def train_env_of(env_id: str) -> str:
     """The env an agent trains on before facing ``env_id`` (itself outside the catalog)."""
-    try:
-        from ood_suite import catalog
-    except ImportError:  # pragma: no cover - the catalog ships with ood_suite
-        return env_id
     try:
         return catalog.entry(env_id).train_id
     except KeyError:
@@ -271,8 +268,9 @@ class Job:
 def resolve(spec: JobSpec, agent_cls: type | None = None) -> Job:
     """Resolve a spec: agent class, config, stages, code version and config hash."""
     from ood_suite.evaluator import registry
-    if spec.env_id.startswith("ood_suite:"):   # the same env as the bare ID: the same job
-        spec = dataclasses.replace(spec, env_id=spec.env_id.split(":", 1)[1])
+    module, bare = catalog.split_module(spec.env_id)
+    if module == "ood_suite":   # the same env as the bare ID: the same job
+        spec = dataclasses.replace(spec, env_id=bare)
     target = registry.target_of(spec.agent)
     if agent_cls is None:
         agent_cls = registry.load(spec.agent)

@@ -33,6 +33,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from ood_suite.catalog import bare_id
 from ood_suite.evaluator import registry
 from ood_suite.evaluator.agent import EVAL, EVALUATE, EXPLORE
 from ood_suite.evaluator.checkpoint import (Checkpoints, FileLock, verify,
@@ -111,10 +112,6 @@ class RunOptions:
 
 
 # -- envs --------------------------------------------------------------------------
-def _bare_id(env_id: str) -> str:
-    return env_id.split(":", 1)[-1]
-
-
 def env_kwargs_for(env_id: str, config: Mapping[str, Any],
                    target_env_id: str | None = None) -> dict[str, Any]:
     """gym.make kwargs of a stage's env: ``env_kwargs`` (every stage: image size, action
@@ -123,9 +120,9 @@ def env_kwargs_for(env_id: str, config: Mapping[str, Any],
     import gymnasium as gym
     import ood_suite  # noqa: F401  (registers the IDs)
     kwargs = dict(config.get("env_kwargs") or {})
-    if target_env_id is not None and _bare_id(env_id) == _bare_id(target_env_id):
+    if target_env_id is not None and bare_id(env_id) == bare_id(target_env_id):
         kwargs.update(config.get("target_env_kwargs") or {})
-    if gym.spec(_bare_id(env_id)).namespace == "OOD":
+    if gym.spec(bare_id(env_id)).namespace == "OOD":
         kwargs.setdefault("obs_mode", config.get("obs_mode", "pixels"))
     return kwargs
 
@@ -173,11 +170,11 @@ def episode_length_hint(env_id: str, config: Mapping[str, Any]) -> int:
     try:
         import gymnasium as gym
         import ood_suite  # noqa: F401
-        spec = gym.spec(_bare_id(env_id))
+        spec = gym.spec(bare_id(env_id))
         if spec.max_episode_steps:
             return int(spec.max_episode_steps)
         if spec.namespace == "OOD":
-            return 50 if _bare_id(env_id).split("/")[1].startswith("Fetch") else 500
+            return 50 if bare_id(env_id).split("/")[1].startswith("Fetch") else 500
     except Exception:
         pass
     return 500
@@ -582,7 +579,7 @@ class JobRunner:
     def _eval_stage(self, k: int, stage: Stage, metrics: MetricsLog) -> dict[str, Any]:
         from ood_suite.seeds import eval_seeds
         n_eps = int(stage.steps)
-        seeds = eval_seeds(_bare_id(stage.env_id), n_eps)
+        seeds = eval_seeds(bare_id(stage.env_id), n_eps)
         n = min(int(self.cfg["num_envs"]), n_eps)
         envs = make_vector_env(stage.env_id, n, self.cfg, self.job.spec.env_id)
         t0 = time.monotonic()
