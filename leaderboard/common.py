@@ -111,19 +111,23 @@ def describe_cells(resolved: Sequence[ResolvedCell], extra: Sequence[tuple[str, 
 
 def dmc_caps(resolved: Sequence[ResolvedCell]) -> list[tuple[int, int, int]]:
     """(largest return, episode_steps, action_repeat) of the DMC jobs whose episodes are
-    capped below dm_control's 1000 control steps (at most 1 reward per control step;
-    ``episode_steps`` counts agent steps of ``action_repeat`` control steps), sorted."""
-    import inspect
-    from ood_suite.envs.dmc import DMCEnv
-    repeat = inspect.signature(DMCEnv).parameters["action_repeat"].default
+    capped below the task's episode (dm_control's 1000 control steps; at most 1 reward per
+    control step; ``episode_steps`` counts agent steps of ``action_repeat`` control steps),
+    sorted."""
+    from ood_suite import catalog
     out = set()
     for rc in resolved:
         for j in rc.jobs:
             steps = j.config.get("episode_steps")
-            if not steps or S.family_of(j.spec.env_id) == "fetch":
+            try:
+                task = catalog.entry(j.spec.env_id).spec
+            except KeyError:      # not a suite env: its episode is not known here
                 continue
-            ar = int((j.config.get("env_kwargs") or {}).get("action_repeat", repeat))
-            if int(steps) * ar < DMC_MAX:
+            if not steps or task.family == "fetch":
+                continue
+            ar = int((j.config.get("env_kwargs") or {}).get("action_repeat",
+                                                           task.action_repeat))
+            if int(steps) * ar < task.episode_steps:
                 out.add((int(steps) * ar, int(steps), ar))
     return sorted(out)
 

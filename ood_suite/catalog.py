@@ -23,6 +23,14 @@ class Task:
     torso: str | None = None  # body whose mass the Dist splits perturb
     goal_task: bool = False   # has a sampled target (UnseenGoal applies)
     notes: str = ""
+    # control steps per episode (DMC: dm_control's time limit; Fetch: the suite's own
+    # truncation), and the action repeat the env uses unless given one
+    episode_steps: int = field(kw_only=True)
+    action_repeat: int = field(kw_only=True)
+
+    def agent_steps(self, action_repeat: int | None = None) -> int:
+        """Agent steps per episode at ``action_repeat`` (default: the task's own)."""
+        return -(-self.episode_steps // (action_repeat or self.action_repeat))
 
 
 @dataclass(frozen=True)
@@ -40,19 +48,25 @@ DMC_TASKS = ("AcrobotSwingup", "ReacherHard", "HopperHop", "WalkerWalk", "Walker
              "CheetahRun", "QuadrupedRun", "QuadrupedEscape", "HumanoidWalk")
 FETCH_TASKS = ("FetchReach", "FetchPush", "FetchSlide")
 
+# The episode of each family: DMC 1000 control steps, action repeat 2 (DreamerV3, 2023);
+# Fetch 50 steps at its native 25 Hz control (the gymnasium-robotics TimeLimit's length).
+_DMC = {"episode_steps": 1000, "action_repeat": 2}
+_FETCH = {"episode_steps": 50, "action_repeat": 1}
+
 TASKS: dict[str, Task] = {
-    "AcrobotSwingup": Task("dmc", "acrobot", "swingup", 0, 200_000),
-    "ReacherHard": Task("dmc", "reacher", "hard", 0, 500_000, goal_task=True),
-    "HopperHop": Task("dmc", "hopper", "hop", 0, 500_000, torso="torso"),
-    "WalkerWalk": Task("dmc", "walker", "walk", 0, 500_000, torso="torso"),
-    "WalkerRun": Task("dmc", "walker", "run", 0, 500_000, torso="torso"),
-    "CheetahRun": Task("dmc", "cheetah", "run", 0, 500_000, torso="torso"),
-    "QuadrupedRun": Task("dmc", "quadruped", "run", 2, 1_000_000, torso="torso"),
-    "QuadrupedEscape": Task("dmc", "quadruped", "escape", 2, 1_000_000, torso="torso"),
-    "HumanoidWalk": Task("dmc", "humanoid", "walk", 0, 1_000_000, torso="torso"),
-    "FetchReach": Task("fetch", "reach", "", None, 200_000, goal_task=True),
-    "FetchPush": Task("fetch", "push", "", None, 500_000, goal_task=True),
-    "FetchSlide": Task("fetch", "slide", "", None, 1_000_000, goal_task=True),
+    "AcrobotSwingup": Task("dmc", "acrobot", "swingup", 0, 200_000, **_DMC),
+    "ReacherHard": Task("dmc", "reacher", "hard", 0, 500_000, goal_task=True, **_DMC),
+    "HopperHop": Task("dmc", "hopper", "hop", 0, 500_000, torso="torso", **_DMC),
+    "WalkerWalk": Task("dmc", "walker", "walk", 0, 500_000, torso="torso", **_DMC),
+    "WalkerRun": Task("dmc", "walker", "run", 0, 500_000, torso="torso", **_DMC),
+    "CheetahRun": Task("dmc", "cheetah", "run", 0, 500_000, torso="torso", **_DMC),
+    "QuadrupedRun": Task("dmc", "quadruped", "run", 2, 1_000_000, torso="torso", **_DMC),
+    "QuadrupedEscape": Task("dmc", "quadruped", "escape", 2, 1_000_000, torso="torso",
+                            **_DMC),
+    "HumanoidWalk": Task("dmc", "humanoid", "walk", 0, 1_000_000, torso="torso", **_DMC),
+    "FetchReach": Task("fetch", "reach", "", None, 200_000, goal_task=True, **_FETCH),
+    "FetchPush": Task("fetch", "push", "", None, 500_000, goal_task=True, **_FETCH),
+    "FetchSlide": Task("fetch", "slide", "", None, 1_000_000, goal_task=True, **_FETCH),
 }
 
 # Train configuration of every task; each variant overrides exactly one axis of it.

@@ -62,7 +62,7 @@ def measure(env_id: str, seeds: tuple[int, ...] = (0, 1, 2)) -> dict[str, float]
     from ood_suite import catalog
     e = catalog.entry(env_id)
     fetch = e.spec.family == "fetch"
-    steps = 50 if fetch else DMC_STEPS
+    steps = e.spec.agent_steps() if fetch else DMC_STEPS   # Fetch: a whole episode
     out = {"state": 0.0, "reward": 0.0, "frame": 0.0}
     train = gym.make(e.train_id, obs_mode="state")
     shifted = gym.make(env_id, obs_mode="state")

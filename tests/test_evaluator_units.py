@@ -296,6 +296,17 @@ def test_fetch_success_rate_is_reported(tmp_path):
     assert m["success_rate"] is not None and len(m["successes"]) == 2
 
 
+def test_progress_episode_length_comes_from_the_catalog():
+    from ood_suite.evaluator.runner import episode_length_hint
+    assert episode_length_hint("OOD/WalkerWalk-Train-v0", {}) == 500
+    assert episode_length_hint("ood_suite:OOD/WalkerWalk-Train-v0", {}) == 500
+    assert episode_length_hint("OOD/WalkerWalk-Train-v0",
+                               {"env_kwargs": {"action_repeat": 4}}) == 250
+    assert episode_length_hint("OOD/FetchPush-Train-v0", {}) == 50
+    assert episode_length_hint("OOD/FetchPush-Train-v0", {"episode_steps": 7}) == 7
+    assert episode_length_hint("Pendulum-v1", {}) == 200      # its TimeLimit
+
+
 def test_non_suite_env_ids_work(tmp_path):
     job = resolve(JobSpec("random", "Pendulum-v1", "zeroshot", "smoke", 0,
                           tiny(obs_mode="pixels", episode_steps=30)))

@@ -82,6 +82,28 @@ def test_dmc_episode_is_1000_control_steps_with_action_repeat_2():
     assert env.unwrapped._dm.physics.data.time == pytest.approx(10.0)  # 1000 x 0.01 s
 
 
+def test_the_catalog_episode_is_the_envs():
+    """Task.episode_steps / action_repeat are what the envs do: dm_control's time limit of
+    each DMC task, the Fetch env's truncation, and each env's default action repeat."""
+    from dm_control import suite
+    from ood_suite import catalog
+    for name, t in catalog.TASKS.items():
+        env = gym.make(f"OOD/{name}-Train-v0", obs_mode="state").unwrapped
+        assert env.action_repeat == t.action_repeat, name
+        if t.family == "dmc":
+            assert suite.load(t.domain, t.task)._step_limit == t.episode_steps, name
+        env.close()
+    env = gym.make("OOD/FetchReach-Train-v0", obs_mode="state")
+    env.reset(seed=0)
+    n, truncated = 0, False
+    while not truncated:
+        truncated = env.step(env.action_space.sample())[3]
+        n += 1
+    assert n == catalog.TASKS["FetchReach"].agent_steps() == 50
+    assert catalog.TASKS["CheetahRun"].agent_steps() == 500
+    assert catalog.TASKS["CheetahRun"].agent_steps(3) == 334   # the last step is short
+
+
 def test_reward_is_summed_over_repeats():
     """Reward of one agent step == the sum of the dm_control rewards of its repeats."""
     from dm_control import suite

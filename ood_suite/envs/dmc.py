@@ -23,9 +23,12 @@ REACHER_WORKSPACE = 0.24
 
 
 class DMCEnv(OODEnv):
-    """``OOD/<DMC task>-<variant>-v0``; action repeat 2 by default (DreamerV3, 2023)."""
+    """``OOD/<DMC task>-<variant>-v0``; action repeat by default the catalog's (2)."""
 
-    def __init__(self, task: str, variant: str, *, action_repeat: int = 2, **kwargs: Any):
+    def __init__(self, task: str, variant: str, *, action_repeat: int | None = None,
+                 **kwargs: Any):
+        if action_repeat is None:
+            action_repeat = catalog.TASKS[task].action_repeat
         if not (isinstance(action_repeat, (int, np.integer)) and 1 <= action_repeat <= 8):
             raise ValueError(f"action_repeat={action_repeat!r} is out of range; valid: 1..8")
         self.action_repeat = int(action_repeat)

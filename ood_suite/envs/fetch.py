@@ -82,10 +82,9 @@ with contextlib.redirect_stderr(io.StringIO()):
     from gymnasium_robotics.envs.fetch.reach import MujocoFetchReachEnv
     from gymnasium_robotics.envs.fetch.slide import MujocoFetchSlideEnv
 
-from ood_suite import shifts
+from ood_suite import catalog, shifts
 from ood_suite.envs.base import OODEnv, gl_made, gl_started
 
-EPISODE_STEPS = 50
 CONTROL_HZ = 25  # 20 substeps x 2 ms
 
 # Extra blocks: colours (blue, yellow), resting places in the XML (on the table, out of
@@ -217,12 +216,16 @@ class FetchEnv(OODEnv):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
-    def __init__(self, task: str, variant: str, *, action_repeat: int = 1, **kwargs: Any):
-        if action_repeat != 1:
-            raise ValueError(f"action_repeat={action_repeat!r}; valid: 1 (Fetch runs at its "
-                             f"native {CONTROL_HZ} Hz control, 50 steps per episode)")
-        self.action_repeat = 1
-        self._init_kwargs = {"action_repeat": 1}
+    def __init__(self, task: str, variant: str, *, action_repeat: int | None = None,
+                 **kwargs: Any):
+        spec = catalog.TASKS[task]
+        if action_repeat not in (None, spec.action_repeat):
+            raise ValueError(f"action_repeat={action_repeat!r}; valid: {spec.action_repeat} "
+                             f"(Fetch runs at its native {CONTROL_HZ} Hz control, "
+                             f"{spec.episode_steps} steps per episode)")
+        self.action_repeat = spec.action_repeat
+        self.episode_steps = spec.episode_steps
+        self._init_kwargs = {"action_repeat": self.action_repeat}
         self._renderers: dict[int, mujoco.Renderer] = {}
         self._frame_cache: tuple[int, int, np.ndarray] | None = None
         self._version = 0   # bumped whenever the simulation state changes
@@ -322,7 +325,7 @@ class FetchEnv(OODEnv):
         self._steps += 1
         self._version += 1
         info = {"is_success": float(base_info["is_success"])}
-        return float(reward), False, self._steps >= EPISODE_STEPS, info
+        return float(reward), False, self._steps >= self.episode_steps, info
 
     # ---- pickle (see OODEnv.__reduce__): the base env is rebuilt, its episode restored ----
     def _sim_snapshot(self) -> dict[str, Any]:

@@ -33,6 +33,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from ood_suite import catalog
 from ood_suite.catalog import bare_id
 from ood_suite.evaluator import registry
 from ood_suite.evaluator.agent import EVAL, EVALUATE, EXPLORE
@@ -164,17 +165,20 @@ def make_vector_env(env_id: str, num_envs: int, config: Mapping[str, Any],
 
 
 def episode_length_hint(env_id: str, config: Mapping[str, Any]) -> int:
-    """Expected episode length (progress ETA only)."""
+    """Expected episode length in agent steps (progress ETA only)."""
     if config.get("episode_steps"):
         return int(config["episode_steps"])
     try:
+        task = catalog.entry(env_id).spec
+    except KeyError:
+        task = None
+    try:
+        if task is not None:
+            return task.agent_steps((config.get("env_kwargs") or {}).get("action_repeat"))
         import gymnasium as gym
-        import ood_suite  # noqa: F401
-        spec = gym.spec(bare_id(env_id))
-        if spec.max_episode_steps:
-            return int(spec.max_episode_steps)
-        if spec.namespace == "OOD":
-            return 50 if bare_id(env_id).split("/")[1].startswith("Fetch") else 500
+        steps = gym.spec(bare_id(env_id)).max_episode_steps   # another env: its TimeLimit
+        if steps:
+            return int(steps)
     except Exception:
         pass
     return 500
