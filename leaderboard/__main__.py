@@ -199,9 +199,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     from ood_suite.evaluator.store import ResultsStore, StoreError
     from leaderboard import grid, stats, render as R
     from leaderboard.common import Context
-    if a.budget not in budgets.BUDGETS:
-        print(f"leaderboard: unknown budget {a.budget!r}; available: "
-              f"{', '.join(budgets.BUDGETS)}", file=sys.stderr)
+    try:
+        budgets.check_name(a.budget)
+    except budgets.BudgetError as e:
+        print(f"leaderboard: {e}", file=sys.stderr)
         return 2
     try:
         extra = P.parse_overrides(a.set)

@@ -574,6 +574,17 @@ def test_repeated_seeds_and_unknown_tasks_exit_2(tmp_path, capsys, argv, message
     assert not (tmp_path / "out").exists()
 
 
+def test_an_unknown_budget_exits_2_with_the_evaluators_message(tmp_path, capsys):
+    from ood_suite.evaluator import budgets
+    from leaderboard.__main__ import main
+    with pytest.raises(budgets.BudgetError) as e:
+        budgets.check_name("huge")
+    rc = main(["table2", "--budget", "huge", "--no-run", "--results",
+               str(tmp_path / "r.sqlite"), "--out-dir", str(tmp_path / "out")])
+    assert rc == 2 and capsys.readouterr().err == f"leaderboard: {e.value}\n"
+    assert not (tmp_path / "r.sqlite").exists()
+
+
 def test_table11_alternates_agents_and_pools_their_rounds(monkeypatch):
     from leaderboard import table11
     calls = []

@@ -103,12 +103,16 @@ class BudgetError(ValueError):
     """A bad budget name, field or value (the CLI turns it into exit code 2)."""
 
 
+def check_name(name: str) -> str:
+    """``name`` if it names a budget; BudgetError listing the budgets otherwise."""
+    if name not in BUDGETS:
+        raise BudgetError(f"unknown budget {name!r}; available: {', '.join(BUDGETS)}")
+    return name
+
+
 def budget(name: str) -> dict[str, Any]:
     """A copy of budget ``name``."""
-    try:
-        return dict(BUDGETS[name])
-    except KeyError:
-        raise BudgetError(f"unknown budget {name!r}; available: {', '.join(BUDGETS)}") from None
+    return dict(BUDGETS[check_name(name)])
 
 
 def coerce(key: str, value: Any) -> Any:

@@ -298,8 +298,10 @@ def _matches(row, filters) -> bool:
 def build_grid(a: argparse.Namespace) -> list:
     """Resolve the run arguments into jobs (UsageError on any bad input)."""
     from ood_suite.evaluator import budgets, protocols, registry, suites
-    if a.budget not in budgets.BUDGETS:
-        raise UsageError(f"unknown budget {a.budget!r}; available: {', '.join(budgets.BUDGETS)}")
+    try:
+        budgets.check_name(a.budget)
+    except budgets.BudgetError as e:
+        raise UsageError(str(e)) from None
     if a.workers is not None and a.workers < 0:
         raise UsageError(f"--workers {a.workers}: must be >= 0")
     if a.retries < 0:
