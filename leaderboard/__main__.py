@@ -32,8 +32,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("tables", nargs="+", metavar="TABLE",
                    help=f"{', '.join(TABLES)}, or all (the paper's tables)")
     p.add_argument("--budget", required=True, help="smoke | cpu | paper")
-    p.add_argument("--results", default=None,
-                   help="results database (default runs/results.sqlite, ood-eval's)")
+    from ood_suite.evaluator.store import DEFAULT_RESULTS
+    p.add_argument("--results", default=DEFAULT_RESULTS,
+                   help=f"results database (default {DEFAULT_RESULTS}, ood-eval's)")
     p.add_argument("--runs-dir", default=None, help="default: beside --results")
     from ood_suite.evaluator.archive import DEFAULT_DIR
     p.add_argument("--archive", default=DEFAULT_DIR, metavar="DIR",
@@ -209,7 +210,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except P.ConfigError as e:
         print(f"leaderboard: {e}", file=sys.stderr)
         return 2
-    results = a.results or grid.DEFAULT_RESULTS
+    results = a.results
     runs_dir = a.runs_dir or os.path.dirname(os.path.abspath(results))
     seeds = a.seeds if a.seeds is not None else grid.DEFAULT_SEEDS.get(a.budget, [0])
     if len(set(seeds)) != len(seeds) or min(seeds) < 0:

@@ -42,9 +42,6 @@ LEADERBOARD_VERSION = "1"
 #: training seeds per budget when the command line gives none (Table 5 says 5 seeds)
 DEFAULT_SEEDS = {"smoke": [0, 1], "cpu": [0, 1, 2], "paper": [0, 1, 2, 3, 4]}
 
-DEFAULT_RESULTS = os.path.join("runs", "results.sqlite")
-
-
 @dataclass(frozen=True)
 class Cell:
     """One agent configuration on one env: a table cell once aggregated over seeds."""
@@ -133,8 +130,6 @@ def make_backend(name: str = "local", workers: int | None = None,
     from ood_suite.evaluator import backends
     opts = {"runs_dir": runs_dir, "resume": True, "tensorboard": tensorboard,
             "stage_cache": True}
-    if workers is None:
-        workers = 1 if name == "local" else 0
     return backends.make_backend(name, workers, ray_address, opts)
 
 

@@ -585,6 +585,19 @@ def test_an_unknown_budget_exits_2_with_the_evaluators_message(tmp_path, capsys)
     assert not (tmp_path / "r.sqlite").exists()
 
 
+def test_the_results_file_and_the_workers_default_as_ood_evals():
+    from ood_suite.evaluator import backends, cli
+    from leaderboard.__main__ import _parser
+    ours = _parser().parse_args(["table2", "--budget", "smoke"])
+    theirs = cli._parser().parse_args(["run", "--agent", "random"])
+    assert ours.results == theirs.results == os.path.join("runs", "results.sqlite")
+    assert ours.workers is None and theirs.workers is None    # both: make_backend's default
+    b = grid.make_backend("local")
+    assert isinstance(b, backends.LocalBackend) and b.capacity == 1
+    assert backends.DEFAULT_WORKERS == {"local": 1, "ray": 0}
+    b.shutdown()
+
+
 def test_table11_alternates_agents_and_pools_their_rounds(monkeypatch):
     from leaderboard import table11
     calls = []

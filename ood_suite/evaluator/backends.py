@@ -351,8 +351,15 @@ class RayBackend:
             self.ray.shutdown()
 
 
-def make_backend(name: str, workers: int, address: str | None, opts: dict,
+#: concurrent jobs when none are asked for (ood-eval and the leaderboard): local one
+#: process; ray 0, i.e. all the cluster's CPUs
+DEFAULT_WORKERS = {"local": 1, "ray": 0}
+
+
+def make_backend(name: str, workers: int | None, address: str | None, opts: dict,
                  gpus_per_job: float | None = None):
+    if workers is None:
+        workers = DEFAULT_WORKERS.get(name, 0)
     if name == "local":
         if int(workers) == 0:     # in the driver: it sees what the driver sees
             _gpu_check(gpus_per_job)

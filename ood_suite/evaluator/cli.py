@@ -18,9 +18,10 @@ import os
 import sys
 from typing import Sequence
 
+from ood_suite.evaluator.store import DEFAULT_RESULTS
+
 EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
 SUBCOMMANDS = ("run", "agents", "results", "budgets", "protocols", "suites")
-DEFAULT_RESULTS = os.path.join("runs", "results.sqlite")
 
 
 class UsageError(Exception):
@@ -364,9 +365,8 @@ def cmd_run(a: argparse.Namespace) -> int:
                                     lambda m: print(f"ood-eval: {m}", file=sys.stderr))
         opts = run_options(a, runs_dir)
         try:
-            workers = a.workers if a.workers is not None else (1 if a.backend == "local" else 0)
             gpus = {} if a.gpus_per_job is None else {"gpus_per_job": a.gpus_per_job}
-            backend = backends.make_backend(a.backend, workers, a.ray_address, opts, **gpus)
+            backend = backends.make_backend(a.backend, a.workers, a.ray_address, opts, **gpus)
         except backends.BackendError as e:
             raise UsageError(str(e)) from None
         progress = (not a.no_progress) and sys.stderr.isatty()

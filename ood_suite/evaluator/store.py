@@ -23,6 +23,9 @@ from typing import Any, Iterable, Mapping
 SCHEMA_VERSION = 1
 _MAGIC = b"SQLite format 3\x00"
 
+#: the results file ood-eval and the leaderboard use unless given --results
+DEFAULT_RESULTS = os.path.join("runs", "results.sqlite")
+
 KEY_COLUMNS = ("agent", "env", "protocol", "budget", "seed", "code_version", "config_hash")
 
 _SCHEMA = """
