@@ -185,8 +185,8 @@ def banner(budget: str, tasks, seeds, render_only=(), *, overrides=(), commit="u
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    from ood_suite.evaluator import set_process_env
+    set_process_env()
     a = _parser().parse_args(argv)
     names = list(dict.fromkeys(t for n in a.tables
                                for t in (PAPER_TABLES if n == "all" else (n,))))

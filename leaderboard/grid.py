@@ -32,7 +32,7 @@ import traceback
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
-from ood_suite.evaluator import protocols as P
+from ood_suite.evaluator import protocols as P, set_process_env
 from ood_suite.evaluator import registry
 from ood_suite.evaluator.store import ResultsStore
 
@@ -312,8 +312,7 @@ def _call(func: str, config: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _child(func: str, config: dict, q) -> None:
-    for k, v in (("MUJOCO_GL", "egl"), ("OMP_WAIT_POLICY", "PASSIVE")):
-        os.environ.setdefault(k, v)
+    set_process_env()
     try:
         q.put(("result", _call(func, config)))
     except BaseException:

@@ -43,20 +43,14 @@ import time
 import traceback
 from typing import Any, Callable, Iterable
 
+from ood_suite.evaluator import PROCESS_ENV, set_process_env
 from ood_suite.evaluator.protocols import Job
 from ood_suite.evaluator.runner import (STOP, RunOptions, estimate_total_steps,
                                         install_stop_signal, run_job)
 
-_ENV_DEFAULTS = {"MUJOCO_GL": "egl", "OMP_WAIT_POLICY": "PASSIVE"}
-
 
 class BackendError(RuntimeError):
     """A backend cannot start (the CLI turns it into exit code 2)."""
-
-
-def _worker_env() -> None:
-    for k, v in _ENV_DEFAULTS.items():
-        os.environ.setdefault(k, v)
 
 
 def _die_with_parent(parent_pid: int) -> None:
@@ -96,7 +90,7 @@ def _gpu_check(gpus_per_job: float | None) -> None:
 def _local_worker(job: dict, opts: dict, events, parent_pid: int) -> None:
     _die_with_parent(parent_pid)
     install_stop_signal()     # SIGTERM: checkpoint at the next episode boundary, then stop
-    _worker_env()
+    set_process_env()
     key = _key_of(job)
     try:
         res = run_job(job, _options(opts, lambda d: events.put(("progress", key, d))))
@@ -166,7 +160,7 @@ class LocalBackend:
         return min(self.gpus, key=lambda g: (load[g], self.gpus.index(g)))
 
     def submit(self, key: str, job: dict) -> None:
-        _worker_env()  # the child inherits the environment before importing mujoco
+        set_process_env()  # the spawned child inherits the environment before importing torch
         gpu = self._next_gpu()
         p = self.ctx.Process(target=_local_worker, args=(job, self.opts, self.events, os.getpid()),
                              name=f"ood-eval-job-{key[:8]}", daemon=False)
@@ -241,7 +235,7 @@ class LocalBackend:
 
 
 def _ray_job(job: dict, opts: dict, progress_queue) -> dict:
-    _worker_env()
+    set_process_env()
     key = _key_of(job)
 
     def progress(d: dict) -> None:
@@ -269,9 +263,10 @@ class RayBackend:
         self.ray = ray
         # a task may run in another working directory (or on another node)
         self.opts = dict(opts, runs_dir=os.path.abspath(opts.get("runs_dir", "runs")))
-        _worker_env()
+        set_process_env()
         kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True,
-                                  "runtime_env": {"env_vars": dict(_ENV_DEFAULTS)}}
+                                  "runtime_env": {"env_vars": {
+                                      "MUJOCO_GL": os.environ["MUJOCO_GL"], **PROCESS_ENV}}}
         if address:
             kwargs["address"] = address
         else:

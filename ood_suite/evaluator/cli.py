@@ -399,8 +399,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in SUBCOMMANDS + ("-h", "--help"):
         argv = ["run"] + argv
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    from ood_suite.evaluator import set_process_env
+    set_process_env()
     from ood_suite.evaluator.store import StoreError
     try:
         a = _parser().parse_args(argv)

@@ -136,7 +136,6 @@ def _make_env(env_id: str, kwargs: dict, max_episode_steps: int | None,
         # closes its envs; a worker dying first would break the pipe mid-episode
         import signal
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    os.environ.setdefault("MUJOCO_GL", "egl")
     import gymnasium as gym
     import ood_suite  # noqa: F401
     if max_episode_steps is not None:
