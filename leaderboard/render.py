@@ -20,7 +20,7 @@ from typing import Any, Iterable, Mapping, Sequence
 from leaderboard.stats import Estimate
 
 MISSING = "— missing"
-NOT_IN_SEED = "not printed in the paper"
+NOT_IN_PAPER = "not printed in the paper"
 _PAPER_FILE = os.path.join(os.path.dirname(__file__), "paper_values.json")
 
 
@@ -55,7 +55,7 @@ def fmt_est(est: Estimate | None, digits: int | str = 1, missing_reason: str | N
 def fmt_paper(entry: Mapping[str, Any] | None, digits: int | None = None, unit: str = "") -> str:
     """A paper value with its unit (e.g. '×') and the section it comes from."""
     if entry is None:
-        return NOT_IN_SEED
+        return NOT_IN_PAPER
     v = entry["value"]
     s = f"{v:.{digits}f}" if digits is not None else f"{v:g}"
     return ("≈ " if entry.get("approx") else "") + s + unit + f" ({entry['section']})"

@@ -142,7 +142,7 @@ def render(ctx: Context, resolved) -> R.TableOutput:
         for col, _, _ in COLUMNS:
             r.append(cell_text(results[(env, col)], ctx, 2 if fetch else 1))
             r.append(R.fmt_paper(paper_lookup(NAME, row=env, col=PAPER_COL[col])).replace(
-                R.NOT_IN_SEED, "not in paper"))
+                R.NOT_IN_PAPER, "not in paper"))
         rows.append(r)
     scope = (f"Rows restricted to the task(s) {', '.join(ctx.tasks)} of the catalog "
              f"({len(envs)} of {len(ood_envs())} OOD envs)." if ctx.tasks else

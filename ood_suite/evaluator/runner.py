@@ -103,7 +103,8 @@ class RunOptions:
     runs_dir: str = "runs"
     resume: bool = True               # continue from the last good checkpoint
     tensorboard: bool = True
-    stage_cache: bool = True          # share identical phases between jobs (see README)
+    stage_cache: bool = True          # share identical phases between jobs (BENCHMARK.md,
+                                      # "Interaction and training": Sharing)
     progress: Callable[[dict], None] | None = None
     log: Callable[[str], None] = _stderr
     stop_after_env_steps: int | None = None  # testing: stop as if killed after N env steps
