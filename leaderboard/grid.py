@@ -364,7 +364,3 @@ def run_measurements(measurements: Sequence[Measurement], mstore: MeasurementSto
             mstore.mark_failed(m.key, str(e))
     return {"jobs": len(measurements), "ran": ran, "skipped": skipped, "failed": failed,
             "unavailable": unavailable}
-
-
-def job_dir(runs_dir: str, job) -> str:
-    return os.path.join(runs_dir, "jobs", job.dirname)

@@ -12,7 +12,6 @@ Rules every table follows:
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, Sequence
@@ -27,12 +26,6 @@ _PAPER_FILE = os.path.join(os.path.dirname(__file__), "paper_values.json")
 def paper_values(table: str) -> list[dict[str, Any]]:
     with open(_PAPER_FILE) as f:
         return json.load(f).get(table, [])
-
-
-def fmt_num(v: float | None, digits: int = 1) -> str:
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return MISSING
-    return f"{v:.{digits}f}"
 
 
 def fmt_est(est: Estimate | None, digits: int | str = 1, missing_reason: str | None = None,

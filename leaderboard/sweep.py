@@ -9,7 +9,6 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 from leaderboard import render as R
-from leaderboard import stats as S
 from leaderboard.common import Context, cell_text, describe_cells, dmc_scale, estimate, read_all
 from leaderboard.grid import Cell
 
@@ -72,7 +71,3 @@ def render(ctx: Context, resolved, *, name: str, title: str, rows: Sequence[Row]
     summary = {f"{r.label} | {c.label}": (lambda e: e.as_dict() if e else None)(
         estimate(results[(r.label, c.label)], ctx)) for r in rows for c in columns}
     return R.TableOutput(name, md + "\n", [fig], summary)
-
-
-def scale_note(env: str) -> str:
-    return "success rate" if S.family_of(env) == "fetch" else "return"

@@ -26,6 +26,8 @@ import json
 import os
 from typing import Any, Mapping
 
+from ood_suite.evaluator.runner import job_dir
+
 from leaderboard import render as R
 from leaderboard import stats as S
 from leaderboard.common import Context, paper_lookup
@@ -71,7 +73,7 @@ def measurements(ctx: Context, resolved) -> list[Measurement]:
         cfg = {"job_key": job.key_str, "env": ENV, "horizon": HORIZON,
                "episodes": EPISODES.get(ctx.budget, 2), "seed": job.spec.seed,
                "integrators": [k for _, k in INTEGRATORS]}
-        where = {"job_dir": os.path.abspath(os.path.join(ctx.runs_dir, "jobs", job.dirname))}
+        where = {"job_dir": os.path.abspath(job_dir(ctx.runs_dir, job))}
         out.append(Measurement(NAME, f"integrators-s{job.spec.seed}",
                                "leaderboard.table10:measure", ctx.budget, job.spec.seed,
                                cfg, (AGENT,), _blocked(rc, ctx, job), where))

@@ -69,14 +69,10 @@ def measure_one(config: Mapping[str, Any]) -> dict[str, Any]:
     agent = cls(obs_space, act_space, cfg, int(config["seed"]))
     agent.begin_phase(SCRATCH, total_steps=10**6, env_id="synthetic", num_envs=1, stage=0,
                       rewarded=True)
-    cuda = False
-    try:
-        import torch
-        cuda = torch.cuda.is_available() and str(getattr(agent, "device", "cpu")).startswith("cuda")
-        if cuda:
-            torch.cuda.reset_peak_memory_stats()
-    except ImportError:
-        torch = None
+    import torch   # the measured agents are torch agents (AGENTS: the measurement requires them)
+    cuda = torch.cuda.is_available() and str(getattr(agent, "device", "cpu")).startswith("cuda")
+    if cuda:
+        torch.cuda.reset_peak_memory_stats()
     for _ in range(int(config["warmup"])):
         agent.train(batch)
     times = []
@@ -117,12 +113,9 @@ def measure(config: Mapping[str, Any]) -> dict[str, Any]:
                   "peak_mib": max(r["peak_mib"] for r in rs), "rounds": len(rs)}
     import platform
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs"
-    try:
-        import torch
-        if torch.cuda.is_available():
-            machine += f", {torch.cuda.get_device_name(0)}"
-    except ImportError:
-        pass
+    import torch
+    if torch.cuda.is_available():
+        machine += f", {torch.cuda.get_device_name(0)}"
     return {"agents": per, "machine": machine,
             "updates": config["updates"]}
 

@@ -46,7 +46,7 @@ from typing import Any, Callable, Iterable
 from ood_suite.evaluator import PROCESS_ENV, set_process_env
 from ood_suite.evaluator.protocols import Job
 from ood_suite.evaluator.runner import (STOP, RunOptions, estimate_total_steps,
-                                        install_stop_signal, run_job)
+                                        install_stop_signal, job_dir, run_job)
 
 
 class BackendError(RuntimeError):
@@ -492,8 +492,7 @@ def run_grid(jobs: Iterable[Job], store, backend, *, force: bool = False,
         while pending or running:
             while pending and len(running) < backend.capacity and STOP.reason is None:
                 job = pending.popleft()
-                store.mark_running(job.key, job.to_dict(),
-                                   os.path.join(runs_dir, "jobs", job.dirname))
+                store.mark_running(job.key, job.to_dict(), job_dir(runs_dir, job))
                 backend.submit(job.key_str, job.to_dict())
                 running[job.key_str] = job
             for kind, key, payload in backend.poll(0.5):

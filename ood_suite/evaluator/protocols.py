@@ -228,7 +228,6 @@ class Job:
     stages: tuple[Stage, ...]
     code_version: str
     config_hash: str
-    extra: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def key(self) -> tuple:

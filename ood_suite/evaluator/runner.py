@@ -28,7 +28,7 @@ import subprocess
 import sys
 import time
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -110,10 +110,14 @@ class RunOptions:
     stop_after_env_steps: int | None = None  # testing: stop as if killed after N env steps
     lock_timeout: float = 120.0
     progress_every_s: float = 0.5
-    extra: dict = field(default_factory=dict)
 
 
 # -- envs --------------------------------------------------------------------------
+def job_dir(runs_dir: str, job: Job) -> str:
+    """Where a job keeps its checkpoints, metrics and TensorBoard logs."""
+    return os.path.join(runs_dir, "jobs", job.dirname)
+
+
 def env_kwargs_for(env_id: str, config: Mapping[str, Any],
                    target_env_id: str | None = None) -> dict[str, Any]:
     """gym.make kwargs of a stage's env: ``env_kwargs`` (every stage: image size, action
@@ -288,7 +292,7 @@ class JobRunner:
         self.opts = options
         self.cfg = dict(job.config)
         self.seed = int(job.spec.seed)
-        self.dir = os.path.join(options.runs_dir, "jobs", job.dirname)
+        self.dir = job_dir(options.runs_dir, job)
         self.agent_cls = registry.load(job.agent_target)
         self.checkpointable = bool(self.agent_cls.supports_checkpoints())
         self.agent = None
