@@ -274,6 +274,22 @@ def test_bad_input_is_one_line_and_exit_code_2(argv, needle, capsys, tmp_path, m
         assert "random" in err[0]
 
 
+@pytest.mark.parametrize("argv", [["--help"], ["run", "--help"], ["--agent", "x", "--help"]])
+def test_help_lists_the_exit_codes(argv, capsys, tmp_path, monkeypatch):
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert [c for c, _ in cli.EXIT_CODES] == [0, 1, 2, 130]
+    listed = out[out.index("exit codes:"):].splitlines()[1:]
+    assert [int(line.split()[0]) for line in listed if not line.startswith(" " * 7)] == \
+        [0, 1, 2, 130]
+    assert "bad input" in out and "stopped" in out and "failed" in out
+    # what the help says bad input gets, it gets
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["--agent", "random", "--env", ENV_A, "--budget", "huge"]) == 2
+
+
 def test_suite_expands_into_a_grid():
     a = cli._parser().parse_args(["run", "--agent", "random", "--suite", "ci"])
     jobs = cli.build_grid(a)

@@ -7,8 +7,7 @@
     ood-eval results --export            # add the done jobs to the committed results/
     ood-eval budgets | protocols | suites
 
-Exit codes: 0 all jobs done, 1 some job failed (the others ran), 2 bad input (unknown
-agent, env, budget, protocol, setting or flag; unusable results file), 130 interrupted.
+Exit codes: ``EXIT_CODES`` below (``ood-eval --help`` lists them).
 """
 from __future__ import annotations
 
@@ -21,6 +20,14 @@ from typing import Sequence
 from ood_suite.evaluator.store import DEFAULT_RESULTS
 
 EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
+EXIT_CODES = (
+    (0, "every job done (now or before)"),
+    (EXIT_FAILED, "some job failed (the others ran); results --export: an archive conflict"),
+    (EXIT_USAGE, "bad input: unknown agent, env, budget, protocol, setting or flag; an "
+                 "unusable results file; another ood-eval writing it"),
+    (EXIT_INTERRUPTED, "stopped (Ctrl-C, SIGTERM): running jobs checkpointed; the same "
+                       "command resumes"),
+)
 SUBCOMMANDS = ("run", "agents", "results", "budgets", "protocols", "suites")
 
 
@@ -33,12 +40,22 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{message} (see {self.prog} --help)")
 
 
+def _exit_codes() -> str:
+    import textwrap
+    return "exit codes:\n" + "\n".join(
+        textwrap.fill(what, 88, initial_indent=f"  {code:<5}", subsequent_indent=" " * 7)
+        for code, what in EXIT_CODES)
+
+
 def _parser() -> argparse.ArgumentParser:
+    fmt = argparse.RawDescriptionHelpFormatter   # keeps the exit codes' lines
     p = _Parser(prog="ood-eval", description="Run agents through the OOD suite's protocols "
-                "and store every result (BENCHMARK.md, 'Protocols').")
+                "and store every result (BENCHMARK.md, 'Protocols').", epilog=_exit_codes(),
+                formatter_class=fmt)
     sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
 
-    r = sub.add_parser("run", help="run a grid of jobs (the default subcommand)")
+    r = sub.add_parser("run", help="run a grid of jobs (the default subcommand)",
+                       epilog=_exit_codes(), formatter_class=fmt)
     r.add_argument("--agent", nargs="+", required=True, metavar="NAME",
                    help="registered agent name(s) (`ood-eval agents`) or module:Class")
     r.add_argument("--env", nargs="+", default=[], metavar="ID", help="target env ID(s)")
