@@ -121,6 +121,17 @@ def _plt():
     return plt
 
 
+def save_figure(fig, path: str, *, tight: bool = True, dpi: int = 110) -> str:
+    """Lay ``fig`` out (unless ``tight`` is False), write it to ``path`` (making its folder),
+    close it; returns ``path``."""
+    if tight:
+        fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    _plt().close(fig)
+    return path
+
+
 def ours_label(n: int) -> str:
     """Legend of our bars: what the error bar is worth at ``n`` seeds."""
     if n < 2:
@@ -168,11 +179,7 @@ def bar_figure(path: str, title: str, labels: Sequence[str],
     ax.set_title(title, fontsize=9)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def grouped_bar_figure(path: str, title: str, groups: Sequence[str],
@@ -205,11 +212,7 @@ def grouped_bar_figure(path: str, title: str, groups: Sequence[str],
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
     ax.legend(handles=handles, fontsize=7, ncol=2)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def interval_figure(path: str, title: str, ests: Mapping[str, Estimate], xlabel: str) -> str:
@@ -225,11 +228,7 @@ def interval_figure(path: str, title: str, ests: Mapping[str, Estimate], xlabel:
     ax.set_yticklabels(names)
     ax.set_xlabel(xlabel)
     ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def profile_figure(path: str, title: str, taus, profiles: Mapping[str, Any],
@@ -247,11 +246,7 @@ def profile_figure(path: str, title: str, taus, profiles: Mapping[str, Any],
     ax.set_ylim(-0.02, 1.02)
     if profiles:
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def note_figure(path: str, title: str, text: str) -> str:
@@ -261,7 +256,4 @@ def note_figure(path: str, title: str, text: str) -> str:
     ax.axis("off")
     ax.set_title(title, fontsize=9)
     ax.text(0.5, 0.45, text, ha="center", va="center", wrap=True, fontsize=8)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, tight=False)

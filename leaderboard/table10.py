@@ -234,7 +234,4 @@ def energy_figure(path: str, curves: Mapping[str, Any], budget: str) -> str:
         ax.legend(fontsize=8)
     fig.suptitle(f"Figure 3b — H_φ along open-loop rollouts, AcrobotSwingup, budget "
                  f"{budget}, seed {curves['seed']}", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return R.save_figure(fig, path, dpi=120)
