@@ -6,10 +6,11 @@ column may be paired with a paper column that names the section its values come 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from leaderboard import render as R
-from leaderboard.common import Context, cell_text, describe_cells, dmc_scale, estimate, read_all
+from leaderboard.common import (Context, cell_text, describe_cells, dmc_scale, estimate,
+                                paper_lookup, read_all)
 from leaderboard.grid import Cell
 
 
@@ -20,6 +21,7 @@ class Row:
     overrides: tuple[tuple[str, Any], ...] = ()
     protocol: str | None = None
     note: str = ""
+    paper_row: str | None = None   # the paper's row this one reads (None: the same label)
 
 
 @dataclass(frozen=True)
@@ -36,9 +38,10 @@ def cells(rows: Sequence[Row], columns: Sequence[EnvColumn]) -> list[Cell]:
 
 
 def render(ctx: Context, resolved, *, name: str, title: str, rows: Sequence[Row],
-           columns: Sequence[EnvColumn], notes: Sequence[str] = (),
-           paper_of=None) -> R.TableOutput:
-    """``paper_of(row_label, column) -> entry | None`` finds the paper's value."""
+           columns: Sequence[EnvColumn], notes: Sequence[str] = ()) -> R.TableOutput:
+    """A paired paper column shows the entry of paper_values.json's table ``name`` whose
+    ``row`` is the row's ``paper_row`` (default its label) and that has the column's
+    ``paper_match``."""
     results = read_all(ctx, resolved)
     headers = ["configuration"]
     for c in columns:
@@ -52,8 +55,9 @@ def render(ctx: Context, resolved, *, name: str, title: str, rows: Sequence[Row]
         for c in columns:
             cr = results[(r.label, c.label)]
             line.append(cell_text(cr, ctx))
-            entry = paper_of(r.label, c) if (paper_of and c.paper_header) else None
+            entry = None
             if c.paper_header:
+                entry = paper_lookup(name, row=r.paper_row or r.label, **(c.paper_match or {}))
                 line.append(R.fmt_paper(entry))
             fig_labels.append(f"{r.label}\n{c.label}" if len(columns) > 1 else r.label)
             fig_ours.append(estimate(cr, ctx))
@@ -71,3 +75,17 @@ def render(ctx: Context, resolved, *, name: str, title: str, rows: Sequence[Row]
     summary = {f"{r.label} | {c.label}": (lambda e: e.as_dict() if e else None)(
         estimate(results[(r.label, c.label)], ctx)) for r in rows for c in columns}
     return R.TableOutput(name, md + "\n", [fig], summary)
+
+
+def table(name: str, title: str, rows: Sequence[Row], columns: Sequence[EnvColumn],
+          notes: Sequence[str] = (), notes_of: Callable[[Any], Sequence[str]] | None = None):
+    """A sweep table module's ``cells(ctx)`` and ``render(ctx, resolved)``
+    (``cells, render = sweep.table(...)``); ``notes_of(resolved)``: notes that depend on
+    the grid's jobs, after ``notes``."""
+    def table_cells(ctx: Context) -> list[Cell]:
+        return cells(rows, columns)
+
+    def table_render(ctx: Context, resolved) -> R.TableOutput:
+        return render(ctx, resolved, name=name, title=title, rows=rows, columns=columns,
+                      notes=tuple(notes) + tuple(notes_of(resolved) if notes_of else ()))
+    return table_cells, table_render

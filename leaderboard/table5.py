@@ -9,7 +9,6 @@ override ``tau`` (a different τ is a different config hash, hence a different j
 from __future__ import annotations
 
 from leaderboard import sweep
-from leaderboard.common import Context, paper_lookup
 
 NAME = "table5"
 TITLE = "Table 5 — InfoNCE temperature τ (DreamSAC, ReacherHard-UnseenView)"
@@ -23,11 +22,4 @@ NOTES = ("Paper inconsistency, shown not hidden: Table 5's caption names Reacher
          "(Unseen View) while §6.3's text says the sensitivity analysis is on 'FetchPush New "
          "View'. The paper prints one set of numbers; we run the caption's env.",)
 
-
-def cells(ctx: Context):
-    return sweep.cells(ROWS, COLUMNS)
-
-
-def render(ctx: Context, resolved):
-    return sweep.render(ctx, resolved, name=NAME, title=TITLE, rows=ROWS, columns=COLUMNS,
-                        notes=NOTES, paper_of=lambda row, col: paper_lookup(NAME, row=row))
+cells, render = sweep.table(NAME, TITLE, ROWS, COLUMNS, NOTES)

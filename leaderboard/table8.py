@@ -17,7 +17,7 @@ labelled: zero-shot (``zeroshot-a``) and Opt B (``fewshot-b``, Algorithm 1 lines
 from __future__ import annotations
 
 from leaderboard import sweep
-from leaderboard.common import PROTOCOL_AMBIGUITY, Context, camera_note, paper_lookup
+from leaderboard.common import PROTOCOL_AMBIGUITY, camera_note
 
 NAME = "table8"
 TITLE = "Table 8 — exploration bonus on the Hamiltonian backbone (WalkerWalk-UnseenGravity)"
@@ -34,10 +34,9 @@ _CONFIGS = (
     ("context: DreamerV3+Plan2Explore, plain backbone", "dreamerv3-p2e", (),
      "not the paper's setting (no Hamiltonian prior)"),
 )
-ROWS = tuple(sweep.Row(f"{base} · {plabel}", agent, ov, proto, note)
+#: both protocol readings of a configuration read the paper's one row for it
+ROWS = tuple(sweep.Row(f"{base} · {plabel}", agent, ov, proto, note, paper_row=base)
              for base, agent, ov, note in _CONFIGS for plabel, proto in PROTOCOLS)
-#: row label → the paper's row (both protocol readings share the paper's value)
-PAPER_ROW = {f"{base} · {plabel}": base for base, *_ in _CONFIGS for plabel, _ in PROTOCOLS}
 COLUMNS = (sweep.EnvColumn("WalkerWalk-UnseenGravity", ENV, "paper: Table 8 (§9.2)", None),)
 NOTES = ("Paper inconsistency, shown not hidden: §9.2's text announces the comparison on "
          "GymFetch Heavy Block; Table 8's caption and the text after it say DMC Walker-walk "
@@ -46,12 +45,5 @@ NOTES = ("Paper inconsistency, shown not hidden: §9.2's text announces the comp
          "without the Hamiltonian prior: they are not what the paper's Table 8 measures.",
          PROTOCOL_AMBIGUITY)
 
-
-def cells(ctx: Context):
-    return sweep.cells(ROWS, COLUMNS)
-
-
-def render(ctx: Context, resolved):
-    return sweep.render(ctx, resolved, name=NAME, title=TITLE, rows=ROWS, columns=COLUMNS,
-                        notes=NOTES + (camera_note(resolved),),
-                        paper_of=lambda row, col: paper_lookup(NAME, row=PAPER_ROW[row]))
+cells, render = sweep.table(NAME, TITLE, ROWS, COLUMNS, NOTES,
+                            notes_of=lambda resolved: (camera_note(resolved),))

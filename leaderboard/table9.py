@@ -10,7 +10,6 @@ in-distribution). λ_s reaches the agent as the override ``lambda_s``; 0.01 is i
 from __future__ import annotations
 
 from leaderboard import sweep
-from leaderboard.common import Context, paper_lookup
 
 NAME = "table9"
 TITLE = "Table 9 — action smoothness λ_s (DreamSAC)"
@@ -28,13 +27,4 @@ NOTES = ("Paper inconsistency, shown not hidden: §9.3's text reports the λ_s a
          "Walker-walk (967.43 / 996.50 / 921.66). Both are printed, each beside our run on "
          "the env it names.",)
 
-
-def cells(ctx: Context):
-    return sweep.cells(ROWS, COLUMNS)
-
-
-def render(ctx: Context, resolved):
-    return sweep.render(ctx, resolved, name=NAME, title=TITLE, rows=ROWS, columns=COLUMNS,
-                        notes=NOTES,
-                        paper_of=lambda row, col: paper_lookup(NAME, row=row,
-                                                               **(col.paper_match or {})))
+cells, render = sweep.table(NAME, TITLE, ROWS, COLUMNS, NOTES)
