@@ -52,6 +52,9 @@ def test_paper_budget_is_table7():
     for name, b in budgets.BUDGETS.items():
         assert set(b) == set(budgets.FIELDS), name
         assert budgets.validate(b) == b
+    # the side-by-side table: a row per field in FIELDS' order, a value per budget
+    assert list(budgets._TABLE) == list(budgets.FIELDS)
+    assert {len(row) for row in budgets._TABLE.values()} == {len(budgets.BUDGETS)}
 
 
 @pytest.mark.parametrize("key,value", [("pretrain_steps", -1), ("pretrain_steps", 1.5),

@@ -56,47 +56,43 @@ FIELDS: dict[str, Field] = {
 PROTOCOL_FIELDS = tuple(k for k, f in FIELDS.items() if f.kind == "protocol")
 RUNTIME_FIELDS = tuple(k for k, f in FIELDS.items() if f.kind == "runtime")
 
-# Values shared by every budget (Table 7 where it gives them).
-_TABLE7_AGENT = {"lr_world_model": 1e-4, "lr_actor_critic": 3e-5,
-                 "lr_dynamics_finetune": 1e-5, "grad_clip": 100.0}
-
-BUDGETS: dict[str, dict[str, Any]] = {
-    # CI: a whole pretrain -> adapt -> evaluate job in about a minute on 2 cores with
-    # 64x64 pixels (rendering is ~22 ms a step); episodes capped at 100 steps.
-    "smoke": {
-        "pretrain_steps": 1000, "adapt_steps": 500, "scratch_steps": 1500,
-        "eval_episodes": 2, "episode_steps": 100,
-        "num_envs": 1, "batch_size": 4, "seq_len": 16, "train_ratio": 8.0, "prefill": 200,
-        "replay_capacity": 5000,
-        **_TABLE7_AGENT,
-        "checkpoint_every": 500, "log_every": 250, "replay_chunk": 1024,
-    },
-    # One job in at most 2 h on one core with one torch thread (measured: BENCHMARK.md,
-    # "Budgets"): 3e4 env steps of interaction, the oracle's equal to pretraining +
-    # adaptation; batch and train ratio of the agents' `small` preset (16 x 32, 32).
-    # DreamerV3 from pixels on WalkerWalk is clearly above random after 3e4 steps.
-    "cpu": {
-        "pretrain_steps": 10_000, "adapt_steps": 20_000, "scratch_steps": 30_000,
-        "eval_episodes": 10, "episode_steps": None,
-        "num_envs": 2, "batch_size": 16, "seq_len": 32, "train_ratio": 32.0,
-        "prefill": 2500, "replay_capacity": 50_000,
-        **_TABLE7_AGENT,
-        "checkpoint_every": 5_000, "log_every": 1_000, "replay_chunk": 1024,
-    },
-    # Supplementary Table 7: 2e6 pretraining + 5e5 adaptation steps, batch 50, sequence
-    # 64, lr 1e-4 (world model) / 3e-5 (actor-critic), clip 100; 1e-5 dynamics
-    # fine-tuning in mode B (Algorithm 1). Not in Table 7 and chosen here: train ratio
-    # 512, replay 1e6 and prefill 2500 (DreamerV3 defaults), 10 evaluation episodes, the
-    # oracle's 2.5e6 steps (the same interaction as pretraining + adaptation).
-    "paper": {
-        "pretrain_steps": 2_000_000, "adapt_steps": 500_000, "scratch_steps": 2_500_000,
-        "eval_episodes": 10, "episode_steps": None,
-        "num_envs": 4, "batch_size": 50, "seq_len": 64, "train_ratio": 512.0,
-        "prefill": 2500, "replay_capacity": 1_000_000,
-        **_TABLE7_AGENT,
-        "checkpoint_every": 50_000, "log_every": 10_000, "replay_chunk": 1024,
-    },
+# The budgets side by side, one row per field (FIELDS' order), one column per budget:
+# - smoke: CI, a whole pretrain -> adapt -> evaluate job in about a minute on 2 cores with
+#   64x64 pixels (rendering is ~22 ms a step); episodes capped at 100 steps.
+# - cpu: one job in at most 2 h on one core with one torch thread (measured: BENCHMARK.md,
+#   "Budgets"): 3e4 env steps of interaction, the oracle's equal to pretraining +
+#   adaptation; batch and train ratio of the agents' `small` preset (16 x 32, 32).
+#   DreamerV3 from pixels on WalkerWalk is clearly above random after 3e4 steps.
+# - paper: supplementary Table 7: 2e6 pretraining + 5e5 adaptation steps, batch 50,
+#   sequence 64, lr 1e-4 (world model) / 3e-5 (actor-critic), clip 100; 1e-5 dynamics
+#   fine-tuning in mode B (Algorithm 1). Not in Table 7 and chosen here: train ratio 512,
+#   replay 1e6 and prefill 2500 (DreamerV3 defaults), 10 evaluation episodes, the
+#   oracle's 2.5e6 steps (the same interaction as pretraining + adaptation).
+# The learning rates and the clip are Table 7's in every budget.
+_NAMES = ("smoke", "cpu", "paper")
+_TABLE: dict[str, tuple[Any, ...]] = {
+    #                        smoke    cpu      paper
+    "pretrain_steps":       (1000,    10_000,  2_000_000),
+    "adapt_steps":          (500,     20_000,  500_000),
+    "scratch_steps":        (1500,    30_000,  2_500_000),
+    "eval_episodes":        (2,       10,      10),
+    "episode_steps":        (100,     None,    None),
+    "num_envs":             (1,       2,       4),
+    "batch_size":           (4,       16,      50),
+    "seq_len":              (16,      32,      64),
+    "train_ratio":          (8.0,     32.0,    512.0),
+    "prefill":              (200,     2500,    2500),
+    "replay_capacity":      (5000,    50_000,  1_000_000),
+    "lr_world_model":       (1e-4,    1e-4,    1e-4),
+    "lr_actor_critic":      (3e-5,    3e-5,    3e-5),
+    "lr_dynamics_finetune": (1e-5,    1e-5,    1e-5),
+    "grad_clip":            (100.0,   100.0,   100.0),
+    "checkpoint_every":     (500,     5_000,   50_000),
+    "log_every":            (250,     1_000,   10_000),
+    "replay_chunk":         (1024,    1024,    1024),
 }
+BUDGETS: dict[str, dict[str, Any]] = {
+    name: {key: row[i] for key, row in _TABLE.items()} for i, name in enumerate(_NAMES)}
 
 
 class BudgetError(ValueError):
