@@ -37,8 +37,8 @@ def tasks_table() -> str:
         base, reward = _FAMILY[t.family]
         base = base.format(domain=t.domain, task=t.task, Domain=t.domain.capitalize())
         camera = f"id {t.camera}" if t.camera is not None else "own free camera"
-        rows.append(f"| {name} | {base} | {camera} | {_episode(t)} | {t.action_repeat} | {reward} | "
-                    f"{t.t_anneal:,} |")
+        rows.append(f"| {name} | {base} | {camera} | {_episode(t)} | {t.action_repeat} | "
+                    f"{reward} | {t.t_anneal:,} |")
     return "\n".join(rows)
 
 
