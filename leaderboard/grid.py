@@ -34,7 +34,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from ood_suite.evaluator import protocols as P, set_process_env
 from ood_suite.evaluator import registry
-from ood_suite.evaluator.store import ResultsStore
+from ood_suite.evaluator.store import MEASUREMENT_KEY, MEASUREMENT_SCHEMA, ResultsStore
 
 #: bump when a measurement function changes what it computes (part of its code version)
 LEADERBOARD_VERSION = "1"
@@ -187,27 +187,6 @@ def read_cell(store: ResultsStore, rc: ResolvedCell,
 
 
 # -- measurement jobs --------------------------------------------------------------------
-_MEAS_SCHEMA = """
-CREATE TABLE IF NOT EXISTS leaderboard_measurements (
-    id            INTEGER PRIMARY KEY,
-    tbl           TEXT    NOT NULL,
-    name          TEXT    NOT NULL,
-    budget        TEXT    NOT NULL,
-    seed          INTEGER NOT NULL,
-    code_version  TEXT    NOT NULL,
-    config_hash   TEXT    NOT NULL,
-    status        TEXT    NOT NULL CHECK (status IN ('running', 'done', 'failed')),
-    error         TEXT,
-    result        TEXT,
-    config        TEXT,
-    host          TEXT,
-    attempts      INTEGER NOT NULL DEFAULT 0,
-    started_at    REAL,
-    finished_at   REAL,
-    UNIQUE (tbl, name, budget, seed, code_version, config_hash)
-);
-"""
-MEAS_KEY = ("tbl", "name", "budget", "seed", "code_version", "config_hash")
 
 
 @dataclass(frozen=True)
@@ -258,20 +237,21 @@ class Measurement:
 
 
 class MeasurementStore:
-    """The ``leaderboard_measurements`` table beside the evaluator's ``jobs`` table."""
+    """The ``leaderboard_measurements`` table beside the evaluator's ``jobs`` table (its
+    schema and key: the evaluator store's MEASUREMENT_SCHEMA, MEASUREMENT_KEY)."""
 
     def __init__(self, results: ResultsStore):
         self.path = results.path
         self.db = sqlite3.connect(results.path, timeout=30.0, isolation_level=None)
         self.db.row_factory = sqlite3.Row
         self.db.execute("PRAGMA busy_timeout = 30000")
-        self.db.executescript(_MEAS_SCHEMA)
+        self.db.executescript(MEASUREMENT_SCHEMA)
 
     def close(self) -> None:
         self.db.close()
 
     def _where(self) -> str:
-        return " AND ".join(f"{c} = ?" for c in MEAS_KEY)
+        return " AND ".join(f"{c} = ?" for c in MEASUREMENT_KEY)
 
     def get(self, key: Sequence[Any]) -> dict[str, Any] | None:
         row = self.db.execute(f"SELECT * FROM leaderboard_measurements WHERE {self._where()}",
@@ -287,10 +267,10 @@ class MeasurementStore:
     def mark_running(self, key: Sequence[Any], config: Mapping[str, Any]) -> None:
         now = time.time()
         self.db.execute(
-            f"""INSERT INTO leaderboard_measurements ({', '.join(MEAS_KEY)}, status, config,
-                    host, attempts, started_at)
-                VALUES ({', '.join('?' * len(MEAS_KEY))}, 'running', ?, ?, 1, ?)
-                ON CONFLICT ({', '.join(MEAS_KEY)}) DO UPDATE SET status = 'running',
+            f"""INSERT INTO leaderboard_measurements ({', '.join(MEASUREMENT_KEY)}, status,
+                    config, host, attempts, started_at)
+                VALUES ({', '.join('?' * len(MEASUREMENT_KEY))}, 'running', ?, ?, 1, ?)
+                ON CONFLICT ({', '.join(MEASUREMENT_KEY)}) DO UPDATE SET status = 'running',
                     error = NULL, attempts = attempts + 1, started_at = excluded.started_at,
                     finished_at = NULL""",
             (*key, json.dumps(dict(config), default=str), socket.gethostname(), now))

@@ -26,21 +26,26 @@ _MAGIC = b"SQLite format 3\x00"
 #: the results file ood-eval and the leaderboard use unless given --results
 DEFAULT_RESULTS = os.path.join("runs", "results.sqlite")
 
-KEY_COLUMNS = ("agent", "env", "protocol", "budget", "seed", "code_version", "config_hash")
-
-_SCHEMA = """
-CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-CREATE TABLE jobs (
-    id            INTEGER PRIMARY KEY,
-    agent         TEXT    NOT NULL,
-    env           TEXT    NOT NULL,
-    protocol      TEXT    NOT NULL,
+#: the end of every job key in a results file, and a job's state: the columns the jobs
+#: table and the leaderboard's measurements table share
+_KEY_TAIL = ("budget", "seed", "code_version", "config_hash")
+_KEY_TAIL_AND_STATE = """
     budget        TEXT    NOT NULL,
     seed          INTEGER NOT NULL,
     code_version  TEXT    NOT NULL,
     config_hash   TEXT    NOT NULL,
     status        TEXT    NOT NULL CHECK (status IN ('running', 'done', 'failed')),
-    error         TEXT,
+    error         TEXT,"""
+
+KEY_COLUMNS = ("agent", "env", "protocol", *_KEY_TAIL)
+
+_SCHEMA = f"""
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE jobs (
+    id            INTEGER PRIMARY KEY,
+    agent         TEXT    NOT NULL,
+    env           TEXT    NOT NULL,
+    protocol      TEXT    NOT NULL,{_KEY_TAIL_AND_STATE}
     return_mean   REAL,
     return_std    REAL,
     success_rate  REAL,
@@ -59,9 +64,26 @@ CREATE TABLE jobs (
     created_at    REAL    NOT NULL,
     started_at    REAL,
     finished_at   REAL,
-    UNIQUE (agent, env, protocol, budget, seed, code_version, config_hash)
+    UNIQUE ({', '.join(KEY_COLUMNS)})
 );
 CREATE INDEX jobs_status ON jobs (status);
+"""
+
+#: the leaderboard's measurement jobs (leaderboard.grid.MeasurementStore), in the same file
+MEASUREMENT_KEY = ("tbl", "name", *_KEY_TAIL)
+MEASUREMENT_SCHEMA = f"""
+CREATE TABLE IF NOT EXISTS leaderboard_measurements (
+    id            INTEGER PRIMARY KEY,
+    tbl           TEXT    NOT NULL,
+    name          TEXT    NOT NULL,{_KEY_TAIL_AND_STATE}
+    result        TEXT,
+    config        TEXT,
+    host          TEXT,
+    attempts      INTEGER NOT NULL DEFAULT 0,
+    started_at    REAL,
+    finished_at   REAL,
+    UNIQUE ({', '.join(MEASUREMENT_KEY)})
+);
 """
 
 #: what mark_done writes: a restarted job has none of it until it is done again
