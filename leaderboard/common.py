@@ -10,10 +10,6 @@ from leaderboard import stats as S
 from leaderboard.grid import CellResult, ResolvedCell, read_cell
 
 
-#: dm_control's episode: 1000 control steps of reward <= 1 (stats.normalise's divisor)
-DMC_MAX = 1000
-
-
 @dataclass
 class Context:
     budget: str
@@ -136,9 +132,10 @@ def dmc_scale(resolved: Sequence[ResolvedCell]) -> str:
     """The range of a DMC return cell: '0–1000', or the real maximum under a cap."""
     caps = dmc_caps(resolved)
     if not caps:
-        return f"0–{DMC_MAX}"
-    return (" / ".join(f"0–{m}" for m, _, _ in caps) + f", not 0–{DMC_MAX}: episodes capped "
-            f"at " + " / ".join(f"{s} agent steps × action repeat {ar}" for _, s, ar in caps)
+        return f"0–{S.DMC_MAX}"
+    return (" / ".join(f"0–{m}" for m, _, _ in caps) + f", not 0–{S.DMC_MAX}: episodes "
+            "capped at " + " / ".join(f"{s} agent steps × action repeat {ar}"
+                                      for _, s, ar in caps)
             + ", reward ≤ 1 per control step")
 
 
@@ -148,8 +145,8 @@ def capped_normalised_note(resolved: Sequence[ResolvedCell]) -> str | None:
     if not caps:
         return None
     return (f"DMC returns are {dmc_scale(resolved)}; normalisation still divides by "
-            f"{DMC_MAX}, so normalised DMC scores top out at "
-            + " / ".join(f"{m / DMC_MAX:g}" for m, _, _ in caps) + ", not 1.")
+            f"{S.DMC_MAX}, so normalised DMC scores top out at "
+            + " / ".join(f"{m / S.DMC_MAX:g}" for m, _, _ in caps) + ", not 1.")
 
 
 #: the seed's Train camera (supplementary: azimuth 0°, elevation 15°), a named env setting

@@ -87,7 +87,7 @@ def _aggregates(ctx: Context, results, ood: list[str]) -> tuple[list[str], list[
             cr = results[(env, col)]
             for i, v in enumerate(cr.values):
                 if v is not None:
-                    m[i, j] = v / 1000.0 if S.family_of(env) == "dmc" else v
+                    m[i, j] = S.normalised(env, v)
             for i, r in enumerate(_retention(results, env, col)):
                 if r is not None:
                     k[i, j] = r

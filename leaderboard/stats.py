@@ -60,13 +60,20 @@ def family_of(env_id: str) -> str:
         return "fetch" if "Fetch" in env_id else "dmc"
 
 
+#: the normalised score's DMC divisor: dm_control's most return (1000 control steps of
+#: reward <= 1)
+DMC_MAX = 1000
+
+
 def normalise(env_id: str, row: Mapping[str, Any]) -> float | None:
     """DMC: return / 1000; Fetch: success rate. None when the metric is absent."""
-    if family_of(env_id) == "fetch":
-        v = row.get("success_rate")
-        return None if v is None else float(v)
-    v = row.get("return_mean")
-    return None if v is None else float(v) / 1000.0
+    v = raw_score(env_id, row)
+    return None if v is None else normalised(env_id, v)
+
+
+def normalised(env_id: str, score: float) -> float:
+    """A cell's number (``raw_score``) on the normalised scale."""
+    return score / DMC_MAX if family_of(env_id) == "dmc" else score
 
 
 def raw_score(env_id: str, row: Mapping[str, Any]) -> float | None:

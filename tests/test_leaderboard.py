@@ -82,6 +82,9 @@ def test_normalisation_and_missing_metric():
                        {"return_mean": -30.0, "success_rate": 0.25}) == 0.25
     assert S.normalise("OOD/FetchPush-HeavyBlock-v0", {"return_mean": -30.0}) is None
     assert S.normalise("OOD/ReacherHard-UnseenView-v0", {"return_mean": None}) is None
+    # the gap table normalises cell values with the same rule
+    assert S.normalised("OOD/ReacherHard-UnseenView-v0", 500.0) == 0.5
+    assert S.normalised("OOD/FetchPush-HeavyBlock-v0", 0.25) == 0.25
 
 
 def test_paper_values_name_their_sections_and_both_table9_versions():
