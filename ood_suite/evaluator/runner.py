@@ -34,7 +34,6 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ood_suite import catalog
-from ood_suite.catalog import bare_id
 from ood_suite.evaluator import registry
 from ood_suite.evaluator.agent import EVAL, EVALUATE, EXPLORE
 from ood_suite.evaluator.checkpoint import (Checkpoints, FileLock, verify,
@@ -126,9 +125,9 @@ def env_kwargs_for(env_id: str, config: Mapping[str, Any],
     import gymnasium as gym
     import ood_suite  # noqa: F401  (registers the IDs)
     kwargs = dict(config.get("env_kwargs") or {})
-    if target_env_id is not None and bare_id(env_id) == bare_id(target_env_id):
+    if target_env_id is not None and catalog.bare_id(env_id) == catalog.bare_id(target_env_id):
         kwargs.update(config.get("target_env_kwargs") or {})
-    if gym.spec(bare_id(env_id)).namespace == "OOD":
+    if gym.spec(catalog.bare_id(env_id)).namespace == "OOD":
         kwargs.setdefault("obs_mode", config.get("obs_mode", "pixels"))
     return kwargs
 
@@ -180,7 +179,7 @@ def episode_length_hint(env_id: str, config: Mapping[str, Any]) -> int:
         if task is not None:
             return task.agent_steps((config.get("env_kwargs") or {}).get("action_repeat"))
         import gymnasium as gym
-        steps = gym.spec(bare_id(env_id)).max_episode_steps   # another env: its TimeLimit
+        steps = gym.spec(catalog.bare_id(env_id)).max_episode_steps   # another env: its TimeLimit
         if steps:
             return int(steps)
     except Exception:
@@ -587,7 +586,7 @@ class JobRunner:
     def _eval_stage(self, k: int, stage: Stage, metrics: MetricsLog) -> dict[str, Any]:
         from ood_suite.seeds import eval_seeds
         n_eps = int(stage.steps)
-        seeds = eval_seeds(bare_id(stage.env_id), n_eps)
+        seeds = eval_seeds(catalog.bare_id(stage.env_id), n_eps)
         n = min(int(self.cfg["num_envs"]), n_eps)
         envs = make_vector_env(stage.env_id, n, self.cfg, self.job.spec.env_id)
         t0 = time.monotonic()
