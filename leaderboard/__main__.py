@@ -32,8 +32,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("tables", nargs="+", metavar="TABLE",
                    help=f"{', '.join(TABLES)}, or all (the paper's tables)")
     p.add_argument("--budget", required=True, help="smoke | cpu | paper")
-    p.add_argument("--results", default=None,
-                   help="results database (default runs/results.sqlite, ood-eval's)")
+    from ood_suite.evaluator.store import DEFAULT_RESULTS
+    p.add_argument("--results", default=DEFAULT_RESULTS,
+                   help=f"results database (default {DEFAULT_RESULTS}, ood-eval's)")
     p.add_argument("--runs-dir", default=None, help="default: beside --results")
     from ood_suite.evaluator.archive import DEFAULT_DIR
     p.add_argument("--archive", default=DEFAULT_DIR, metavar="DIR",
@@ -184,8 +185,8 @@ def banner(budget: str, tasks, seeds, render_only=(), *, overrides=(), commit="u
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    from ood_suite.evaluator import set_process_env
+    set_process_env()
     a = _parser().parse_args(argv)
     names = list(dict.fromkeys(t for n in a.tables
                                for t in (PAPER_TABLES if n == "all" else (n,))))
@@ -199,16 +200,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     from ood_suite.evaluator.store import ResultsStore, StoreError
     from leaderboard import grid, stats, render as R
     from leaderboard.common import Context
-    if a.budget not in budgets.BUDGETS:
-        print(f"leaderboard: unknown budget {a.budget!r}; available: "
-              f"{', '.join(budgets.BUDGETS)}", file=sys.stderr)
+    try:
+        budgets.check_name(a.budget)
+    except budgets.BudgetError as e:
+        print(f"leaderboard: {e}", file=sys.stderr)
         return 2
     try:
         extra = P.parse_overrides(a.set)
     except P.ConfigError as e:
         print(f"leaderboard: {e}", file=sys.stderr)
         return 2
-    results = a.results or grid.DEFAULT_RESULTS
+    results = a.results
     runs_dir = a.runs_dir or os.path.dirname(os.path.abspath(results))
     seeds = a.seeds if a.seeds is not None else grid.DEFAULT_SEEDS.get(a.budget, [0])
     if len(set(seeds)) != len(seeds) or min(seeds) < 0:

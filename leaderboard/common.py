@@ -10,10 +10,6 @@ from leaderboard import stats as S
 from leaderboard.grid import CellResult, ResolvedCell, read_cell
 
 
-#: dm_control's episode: 1000 control steps of reward <= 1 (stats.normalise's divisor)
-DMC_MAX = 1000
-
-
 @dataclass
 class Context:
     budget: str
@@ -111,19 +107,23 @@ def describe_cells(resolved: Sequence[ResolvedCell], extra: Sequence[tuple[str, 
 
 def dmc_caps(resolved: Sequence[ResolvedCell]) -> list[tuple[int, int, int]]:
     """(largest return, episode_steps, action_repeat) of the DMC jobs whose episodes are
-    capped below dm_control's 1000 control steps (at most 1 reward per control step;
-    ``episode_steps`` counts agent steps of ``action_repeat`` control steps), sorted."""
-    import inspect
-    from ood_suite.envs.dmc import DMCEnv
-    repeat = inspect.signature(DMCEnv).parameters["action_repeat"].default
+    capped below the task's episode (dm_control's 1000 control steps; at most 1 reward per
+    control step; ``episode_steps`` counts agent steps of ``action_repeat`` control steps),
+    sorted."""
+    from ood_suite import catalog
     out = set()
     for rc in resolved:
         for j in rc.jobs:
             steps = j.config.get("episode_steps")
-            if not steps or S.family_of(j.spec.env_id) == "fetch":
+            try:
+                task = catalog.entry(j.spec.env_id).spec
+            except KeyError:      # not a suite env: its episode is not known here
                 continue
-            ar = int((j.config.get("env_kwargs") or {}).get("action_repeat", repeat))
-            if int(steps) * ar < DMC_MAX:
+            if not steps or task.family == "fetch":
+                continue
+            ar = int((j.config.get("env_kwargs") or {}).get("action_repeat",
+                                                           task.action_repeat))
+            if int(steps) * ar < task.episode_steps:
                 out.add((int(steps) * ar, int(steps), ar))
     return sorted(out)
 
@@ -132,9 +132,10 @@ def dmc_scale(resolved: Sequence[ResolvedCell]) -> str:
     """The range of a DMC return cell: '0–1000', or the real maximum under a cap."""
     caps = dmc_caps(resolved)
     if not caps:
-        return f"0–{DMC_MAX}"
-    return (" / ".join(f"0–{m}" for m, _, _ in caps) + f", not 0–{DMC_MAX}: episodes capped "
-            f"at " + " / ".join(f"{s} agent steps × action repeat {ar}" for _, s, ar in caps)
+        return f"0–{S.DMC_MAX}"
+    return (" / ".join(f"0–{m}" for m, _, _ in caps) + f", not 0–{S.DMC_MAX}: episodes "
+            "capped at " + " / ".join(f"{s} agent steps × action repeat {ar}"
+                                      for _, s, ar in caps)
             + ", reward ≤ 1 per control step")
 
 
@@ -144,8 +145,8 @@ def capped_normalised_note(resolved: Sequence[ResolvedCell]) -> str | None:
     if not caps:
         return None
     return (f"DMC returns are {dmc_scale(resolved)}; normalisation still divides by "
-            f"{DMC_MAX}, so normalised DMC scores top out at "
-            + " / ".join(f"{m / DMC_MAX:g}" for m, _, _ in caps) + ", not 1.")
+            f"{S.DMC_MAX}, so normalised DMC scores top out at "
+            + " / ".join(f"{m / S.DMC_MAX:g}" for m, _, _ in caps) + ", not 1.")
 
 
 #: the seed's Train camera (supplementary: azimuth 0°, elevation 15°), a named env setting

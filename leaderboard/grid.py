@@ -32,18 +32,15 @@ import traceback
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
-from ood_suite.evaluator import protocols as P
+from ood_suite.evaluator import protocols as P, set_process_env
 from ood_suite.evaluator import registry
-from ood_suite.evaluator.store import ResultsStore
+from ood_suite.evaluator.store import MEASUREMENT_KEY, MEASUREMENT_SCHEMA, ResultsStore
 
 #: bump when a measurement function changes what it computes (part of its code version)
 LEADERBOARD_VERSION = "1"
 
 #: training seeds per budget when the command line gives none (Table 5 says 5 seeds)
 DEFAULT_SEEDS = {"smoke": [0, 1], "cpu": [0, 1, 2], "paper": [0, 1, 2, 3, 4]}
-
-DEFAULT_RESULTS = os.path.join("runs", "results.sqlite")
-
 
 @dataclass(frozen=True)
 class Cell:
@@ -133,8 +130,6 @@ def make_backend(name: str = "local", workers: int | None = None,
     from ood_suite.evaluator import backends
     opts = {"runs_dir": runs_dir, "resume": True, "tensorboard": tensorboard,
             "stage_cache": True}
-    if workers is None:
-        workers = 1 if name == "local" else 0
     return backends.make_backend(name, workers, ray_address, opts)
 
 
@@ -192,27 +187,6 @@ def read_cell(store: ResultsStore, rc: ResolvedCell,
 
 
 # -- measurement jobs --------------------------------------------------------------------
-_MEAS_SCHEMA = """
-CREATE TABLE IF NOT EXISTS leaderboard_measurements (
-    id            INTEGER PRIMARY KEY,
-    tbl           TEXT    NOT NULL,
-    name          TEXT    NOT NULL,
-    budget        TEXT    NOT NULL,
-    seed          INTEGER NOT NULL,
-    code_version  TEXT    NOT NULL,
-    config_hash   TEXT    NOT NULL,
-    status        TEXT    NOT NULL CHECK (status IN ('running', 'done', 'failed')),
-    error         TEXT,
-    result        TEXT,
-    config        TEXT,
-    host          TEXT,
-    attempts      INTEGER NOT NULL DEFAULT 0,
-    started_at    REAL,
-    finished_at   REAL,
-    UNIQUE (tbl, name, budget, seed, code_version, config_hash)
-);
-"""
-MEAS_KEY = ("tbl", "name", "budget", "seed", "code_version", "config_hash")
 
 
 @dataclass(frozen=True)
@@ -263,20 +237,21 @@ class Measurement:
 
 
 class MeasurementStore:
-    """The ``leaderboard_measurements`` table beside the evaluator's ``jobs`` table."""
+    """The ``leaderboard_measurements`` table beside the evaluator's ``jobs`` table (its
+    schema and key: the evaluator store's MEASUREMENT_SCHEMA, MEASUREMENT_KEY)."""
 
     def __init__(self, results: ResultsStore):
         self.path = results.path
         self.db = sqlite3.connect(results.path, timeout=30.0, isolation_level=None)
         self.db.row_factory = sqlite3.Row
         self.db.execute("PRAGMA busy_timeout = 30000")
-        self.db.executescript(_MEAS_SCHEMA)
+        self.db.executescript(MEASUREMENT_SCHEMA)
 
     def close(self) -> None:
         self.db.close()
 
     def _where(self) -> str:
-        return " AND ".join(f"{c} = ?" for c in MEAS_KEY)
+        return " AND ".join(f"{c} = ?" for c in MEASUREMENT_KEY)
 
     def get(self, key: Sequence[Any]) -> dict[str, Any] | None:
         row = self.db.execute(f"SELECT * FROM leaderboard_measurements WHERE {self._where()}",
@@ -292,10 +267,10 @@ class MeasurementStore:
     def mark_running(self, key: Sequence[Any], config: Mapping[str, Any]) -> None:
         now = time.time()
         self.db.execute(
-            f"""INSERT INTO leaderboard_measurements ({', '.join(MEAS_KEY)}, status, config,
-                    host, attempts, started_at)
-                VALUES ({', '.join('?' * len(MEAS_KEY))}, 'running', ?, ?, 1, ?)
-                ON CONFLICT ({', '.join(MEAS_KEY)}) DO UPDATE SET status = 'running',
+            f"""INSERT INTO leaderboard_measurements ({', '.join(MEASUREMENT_KEY)}, status,
+                    config, host, attempts, started_at)
+                VALUES ({', '.join('?' * len(MEASUREMENT_KEY))}, 'running', ?, ?, 1, ?)
+                ON CONFLICT ({', '.join(MEASUREMENT_KEY)}) DO UPDATE SET status = 'running',
                     error = NULL, attempts = attempts + 1, started_at = excluded.started_at,
                     finished_at = NULL""",
             (*key, json.dumps(dict(config), default=str), socket.gethostname(), now))
@@ -317,8 +292,7 @@ def _call(func: str, config: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _child(func: str, config: dict, q) -> None:
-    for k, v in (("MUJOCO_GL", "egl"), ("OMP_WAIT_POLICY", "PASSIVE")):
-        os.environ.setdefault(k, v)
+    set_process_env()
     try:
         q.put(("result", _call(func, config)))
     except BaseException:
@@ -370,7 +344,3 @@ def run_measurements(measurements: Sequence[Measurement], mstore: MeasurementSto
             mstore.mark_failed(m.key, str(e))
     return {"jobs": len(measurements), "ran": ran, "skipped": skipped, "failed": failed,
             "unavailable": unavailable}
-
-
-def job_dir(runs_dir: str, job) -> str:
-    return os.path.join(runs_dir, "jobs", job.dirname)

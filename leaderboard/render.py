@@ -12,7 +12,6 @@ Rules every table follows:
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, Sequence
@@ -20,19 +19,13 @@ from typing import Any, Iterable, Mapping, Sequence
 from leaderboard.stats import Estimate
 
 MISSING = "— missing"
-NOT_IN_SEED = "not printed in the paper"
+NOT_IN_PAPER = "not printed in the paper"
 _PAPER_FILE = os.path.join(os.path.dirname(__file__), "paper_values.json")
 
 
 def paper_values(table: str) -> list[dict[str, Any]]:
     with open(_PAPER_FILE) as f:
         return json.load(f).get(table, [])
-
-
-def fmt_num(v: float | None, digits: int = 1) -> str:
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return MISSING
-    return f"{v:.{digits}f}"
 
 
 def fmt_est(est: Estimate | None, digits: int | str = 1, missing_reason: str | None = None,
@@ -55,7 +48,7 @@ def fmt_est(est: Estimate | None, digits: int | str = 1, missing_reason: str | N
 def fmt_paper(entry: Mapping[str, Any] | None, digits: int | None = None, unit: str = "") -> str:
     """A paper value with its unit (e.g. '×') and the section it comes from."""
     if entry is None:
-        return NOT_IN_SEED
+        return NOT_IN_PAPER
     v = entry["value"]
     s = f"{v:.{digits}f}" if digits is not None else f"{v:g}"
     return ("≈ " if entry.get("approx") else "") + s + unit + f" ({entry['section']})"
@@ -128,6 +121,17 @@ def _plt():
     return plt
 
 
+def save_figure(fig, path: str, *, tight: bool = True, dpi: int = 110) -> str:
+    """Lay ``fig`` out (unless ``tight`` is False), write it to ``path`` (making its folder),
+    close it; returns ``path``."""
+    if tight:
+        fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    _plt().close(fig)
+    return path
+
+
 def ours_label(n: int) -> str:
     """Legend of our bars: what the error bar is worth at ``n`` seeds."""
     if n < 2:
@@ -175,11 +179,7 @@ def bar_figure(path: str, title: str, labels: Sequence[str],
     ax.set_title(title, fontsize=9)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def grouped_bar_figure(path: str, title: str, groups: Sequence[str],
@@ -212,11 +212,7 @@ def grouped_bar_figure(path: str, title: str, groups: Sequence[str],
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
     ax.legend(handles=handles, fontsize=7, ncol=2)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def interval_figure(path: str, title: str, ests: Mapping[str, Estimate], xlabel: str) -> str:
@@ -232,11 +228,7 @@ def interval_figure(path: str, title: str, ests: Mapping[str, Estimate], xlabel:
     ax.set_yticklabels(names)
     ax.set_xlabel(xlabel)
     ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def profile_figure(path: str, title: str, taus, profiles: Mapping[str, Any],
@@ -254,11 +246,7 @@ def profile_figure(path: str, title: str, taus, profiles: Mapping[str, Any],
     ax.set_ylim(-0.02, 1.02)
     if profiles:
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def note_figure(path: str, title: str, text: str) -> str:
@@ -268,7 +256,4 @@ def note_figure(path: str, title: str, text: str) -> str:
     ax.axis("off")
     ax.set_title(title, fontsize=9)
     ax.text(0.5, 0.45, text, ha="center", va="center", wrap=True, fontsize=8)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, tight=False)

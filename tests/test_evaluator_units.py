@@ -52,6 +52,9 @@ def test_paper_budget_is_table7():
     for name, b in budgets.BUDGETS.items():
         assert set(b) == set(budgets.FIELDS), name
         assert budgets.validate(b) == b
+    # the side-by-side table: a row per field in FIELDS' order, a value per budget
+    assert list(budgets._TABLE) == list(budgets.FIELDS)
+    assert {len(row) for row in budgets._TABLE.values()} == {len(budgets.BUDGETS)}
 
 
 @pytest.mark.parametrize("key,value", [("pretrain_steps", -1), ("pretrain_steps", 1.5),
@@ -294,6 +297,17 @@ def test_fetch_success_rate_is_reported(tmp_path):
                episode_steps=10, eval_episodes=2)
     m = run_job(job, _opts(tmp_path))["metrics"]
     assert m["success_rate"] is not None and len(m["successes"]) == 2
+
+
+def test_progress_episode_length_comes_from_the_catalog():
+    from ood_suite.evaluator.runner import episode_length_hint
+    assert episode_length_hint("OOD/WalkerWalk-Train-v0", {}) == 500
+    assert episode_length_hint("ood_suite:OOD/WalkerWalk-Train-v0", {}) == 500
+    assert episode_length_hint("OOD/WalkerWalk-Train-v0",
+                               {"env_kwargs": {"action_repeat": 4}}) == 250
+    assert episode_length_hint("OOD/FetchPush-Train-v0", {}) == 50
+    assert episode_length_hint("OOD/FetchPush-Train-v0", {"episode_steps": 7}) == 7
+    assert episode_length_hint("Pendulum-v1", {}) == 200      # its TimeLimit
 
 
 def test_non_suite_env_ids_work(tmp_path):

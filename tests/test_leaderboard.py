@@ -82,6 +82,9 @@ def test_normalisation_and_missing_metric():
                        {"return_mean": -30.0, "success_rate": 0.25}) == 0.25
     assert S.normalise("OOD/FetchPush-HeavyBlock-v0", {"return_mean": -30.0}) is None
     assert S.normalise("OOD/ReacherHard-UnseenView-v0", {"return_mean": None}) is None
+    # the gap table normalises cell values with the same rule
+    assert S.normalised("OOD/ReacherHard-UnseenView-v0", 500.0) == 0.5
+    assert S.normalised("OOD/FetchPush-HeavyBlock-v0", 0.25) == 0.25
 
 
 def test_paper_values_name_their_sections_and_both_table9_versions():
@@ -572,6 +575,30 @@ def test_repeated_seeds_and_unknown_tasks_exit_2(tmp_path, capsys, argv, message
                str(tmp_path / "r.sqlite"), "--out-dir", str(tmp_path / "out"), *argv])
     assert rc == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_an_unknown_budget_exits_2_with_the_evaluators_message(tmp_path, capsys):
+    from ood_suite.evaluator import budgets
+    from leaderboard.__main__ import main
+    with pytest.raises(budgets.BudgetError) as e:
+        budgets.check_name("huge")
+    rc = main(["table2", "--budget", "huge", "--no-run", "--results",
+               str(tmp_path / "r.sqlite"), "--out-dir", str(tmp_path / "out")])
+    assert rc == 2 and capsys.readouterr().err == f"leaderboard: {e.value}\n"
+    assert not (tmp_path / "r.sqlite").exists()
+
+
+def test_the_results_file_and_the_workers_default_as_ood_evals():
+    from ood_suite.evaluator import backends, cli
+    from leaderboard.__main__ import _parser
+    ours = _parser().parse_args(["table2", "--budget", "smoke"])
+    theirs = cli._parser().parse_args(["run", "--agent", "random"])
+    assert ours.results == theirs.results == os.path.join("runs", "results.sqlite")
+    assert ours.workers is None and theirs.workers is None    # both: make_backend's default
+    b = grid.make_backend("local")
+    assert isinstance(b, backends.LocalBackend) and b.capacity == 1
+    assert backends.DEFAULT_WORKERS == {"local": 1, "ray": 0}
+    b.shutdown()
 
 
 def test_table11_alternates_agents_and_pools_their_rounds(monkeypatch):

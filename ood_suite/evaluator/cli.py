@@ -7,8 +7,7 @@
     ood-eval results --export            # add the done jobs to the committed results/
     ood-eval budgets | protocols | suites
 
-Exit codes: 0 all jobs done, 1 some job failed (the others ran), 2 bad input (unknown
-agent, env, budget, protocol, setting or flag; unusable results file), 130 interrupted.
+Exit codes: ``EXIT_CODES`` below (``ood-eval --help`` lists them).
 """
 from __future__ import annotations
 
@@ -18,9 +17,18 @@ import os
 import sys
 from typing import Sequence
 
+from ood_suite.evaluator.store import DEFAULT_RESULTS
+
 EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
+EXIT_CODES = (
+    (0, "every job done (now or before)"),
+    (EXIT_FAILED, "some job failed (the others ran); results --export: an archive conflict"),
+    (EXIT_USAGE, "bad input: unknown agent, env, budget, protocol, setting or flag; an "
+                 "unusable results file; another ood-eval writing it"),
+    (EXIT_INTERRUPTED, "stopped (Ctrl-C, SIGTERM): running jobs checkpointed; the same "
+                       "command resumes"),
+)
 SUBCOMMANDS = ("run", "agents", "results", "budgets", "protocols", "suites")
-DEFAULT_RESULTS = os.path.join("runs", "results.sqlite")
 
 
 class UsageError(Exception):
@@ -32,12 +40,22 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{message} (see {self.prog} --help)")
 
 
+def _exit_codes() -> str:
+    import textwrap
+    return "exit codes:\n" + "\n".join(
+        textwrap.fill(what, 88, initial_indent=f"  {code:<5}", subsequent_indent=" " * 7)
+        for code, what in EXIT_CODES)
+
+
 def _parser() -> argparse.ArgumentParser:
+    fmt = argparse.RawDescriptionHelpFormatter   # keeps the exit codes' lines
     p = _Parser(prog="ood-eval", description="Run agents through the OOD suite's protocols "
-                "and store every result (BENCHMARK.md, 'Protocols').")
+                "and store every result (BENCHMARK.md, 'Protocols').", epilog=_exit_codes(),
+                formatter_class=fmt)
     sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
 
-    r = sub.add_parser("run", help="run a grid of jobs (the default subcommand)")
+    r = sub.add_parser("run", help="run a grid of jobs (the default subcommand)",
+                       epilog=_exit_codes(), formatter_class=fmt)
     r.add_argument("--agent", nargs="+", required=True, metavar="NAME",
                    help="registered agent name(s) (`ood-eval agents`) or module:Class")
     r.add_argument("--env", nargs="+", default=[], metavar="ID", help="target env ID(s)")
@@ -143,10 +161,9 @@ def _err(msg: str) -> None:
 def check_env_id(env_id: str) -> None:
     """UsageError unless ``env_id`` is a registered Gymnasium ID."""
     import gymnasium as gym
-    import ood_suite  # noqa: F401  (registers the suite's IDs)
-    bare = env_id
-    if ":" in env_id:
-        module, bare = env_id.split(":", 1)
+    from ood_suite.catalog import split_module   # (importing it registers the suite's IDs)
+    module, bare = split_module(env_id)
+    if module is not None:
         try:
             importlib.import_module(module)
         except Exception as e:
@@ -299,8 +316,10 @@ def _matches(row, filters) -> bool:
 def build_grid(a: argparse.Namespace) -> list:
     """Resolve the run arguments into jobs (UsageError on any bad input)."""
     from ood_suite.evaluator import budgets, protocols, registry, suites
-    if a.budget not in budgets.BUDGETS:
-        raise UsageError(f"unknown budget {a.budget!r}; available: {', '.join(budgets.BUDGETS)}")
+    try:
+        budgets.check_name(a.budget)
+    except budgets.BudgetError as e:
+        raise UsageError(str(e)) from None
     if a.workers is not None and a.workers < 0:
         raise UsageError(f"--workers {a.workers}: must be >= 0")
     if a.retries < 0:
@@ -363,9 +382,8 @@ def cmd_run(a: argparse.Namespace) -> int:
                                     lambda m: print(f"ood-eval: {m}", file=sys.stderr))
         opts = run_options(a, runs_dir)
         try:
-            workers = a.workers if a.workers is not None else (1 if a.backend == "local" else 0)
             gpus = {} if a.gpus_per_job is None else {"gpus_per_job": a.gpus_per_job}
-            backend = backends.make_backend(a.backend, workers, a.ray_address, opts, **gpus)
+            backend = backends.make_backend(a.backend, a.workers, a.ray_address, opts, **gpus)
         except backends.BackendError as e:
             raise UsageError(str(e)) from None
         progress = (not a.no_progress) and sys.stderr.isatty()
@@ -398,8 +416,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in SUBCOMMANDS + ("-h", "--help"):
         argv = ["run"] + argv
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    from ood_suite.evaluator import set_process_env
+    set_process_env()
     from ood_suite.evaluator.store import StoreError
     try:
         a = _parser().parse_args(argv)
@@ -417,10 +435,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         _err("interrupted; unfinished jobs resume from their checkpoints on the next run")
         return EXIT_INTERRUPTED
-
-
-def entry() -> None:  # pragma: no cover
-    sys.exit(main())
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -28,11 +28,12 @@ import subprocess
 import sys
 import time
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from ood_suite import catalog
 from ood_suite.evaluator import registry
 from ood_suite.evaluator.agent import EVAL, EVALUATE, EXPLORE
 from ood_suite.evaluator.checkpoint import (Checkpoints, FileLock, verify,
@@ -101,18 +102,19 @@ class RunOptions:
     runs_dir: str = "runs"
     resume: bool = True               # continue from the last good checkpoint
     tensorboard: bool = True
-    stage_cache: bool = True          # share identical phases between jobs (see README)
+    stage_cache: bool = True          # share identical phases between jobs (BENCHMARK.md,
+                                      # "Interaction and training": Sharing)
     progress: Callable[[dict], None] | None = None
     log: Callable[[str], None] = _stderr
     stop_after_env_steps: int | None = None  # testing: stop as if killed after N env steps
     lock_timeout: float = 120.0
     progress_every_s: float = 0.5
-    extra: dict = field(default_factory=dict)
 
 
 # -- envs --------------------------------------------------------------------------
-def _bare_id(env_id: str) -> str:
-    return env_id.split(":", 1)[-1]
+def job_dir(runs_dir: str, job: Job) -> str:
+    """Where a job keeps its checkpoints, metrics and TensorBoard logs."""
+    return os.path.join(runs_dir, "jobs", job.dirname)
 
 
 def env_kwargs_for(env_id: str, config: Mapping[str, Any],
@@ -123,9 +125,9 @@ def env_kwargs_for(env_id: str, config: Mapping[str, Any],
     import gymnasium as gym
     import ood_suite  # noqa: F401  (registers the IDs)
     kwargs = dict(config.get("env_kwargs") or {})
-    if target_env_id is not None and _bare_id(env_id) == _bare_id(target_env_id):
+    if target_env_id is not None and catalog.bare_id(env_id) == catalog.bare_id(target_env_id):
         kwargs.update(config.get("target_env_kwargs") or {})
-    if gym.spec(_bare_id(env_id)).namespace == "OOD":
+    if gym.spec(catalog.bare_id(env_id)).namespace == "OOD":
         kwargs.setdefault("obs_mode", config.get("obs_mode", "pixels"))
     return kwargs
 
@@ -138,7 +140,6 @@ def _make_env(env_id: str, kwargs: dict, max_episode_steps: int | None,
         # closes its envs; a worker dying first would break the pipe mid-episode
         import signal
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    os.environ.setdefault("MUJOCO_GL", "egl")
     import gymnasium as gym
     import ood_suite  # noqa: F401
     if max_episode_steps is not None:
@@ -167,17 +168,20 @@ def make_vector_env(env_id: str, num_envs: int, config: Mapping[str, Any],
 
 
 def episode_length_hint(env_id: str, config: Mapping[str, Any]) -> int:
-    """Expected episode length (progress ETA only)."""
+    """Expected episode length in agent steps (progress ETA only)."""
     if config.get("episode_steps"):
         return int(config["episode_steps"])
     try:
+        task = catalog.entry(env_id).spec
+    except KeyError:
+        task = None
+    try:
+        if task is not None:
+            return task.agent_steps((config.get("env_kwargs") or {}).get("action_repeat"))
         import gymnasium as gym
-        import ood_suite  # noqa: F401
-        spec = gym.spec(_bare_id(env_id))
-        if spec.max_episode_steps:
-            return int(spec.max_episode_steps)
-        if spec.namespace == "OOD":
-            return 50 if _bare_id(env_id).split("/")[1].startswith("Fetch") else 500
+        steps = gym.spec(catalog.bare_id(env_id)).max_episode_steps   # another env: its TimeLimit
+        if steps:
+            return int(steps)
     except Exception:
         pass
     return 500
@@ -287,7 +291,7 @@ class JobRunner:
         self.opts = options
         self.cfg = dict(job.config)
         self.seed = int(job.spec.seed)
-        self.dir = os.path.join(options.runs_dir, "jobs", job.dirname)
+        self.dir = job_dir(options.runs_dir, job)
         self.agent_cls = registry.load(job.agent_target)
         self.checkpointable = bool(self.agent_cls.supports_checkpoints())
         self.agent = None
@@ -582,7 +586,7 @@ class JobRunner:
     def _eval_stage(self, k: int, stage: Stage, metrics: MetricsLog) -> dict[str, Any]:
         from ood_suite.seeds import eval_seeds
         n_eps = int(stage.steps)
-        seeds = eval_seeds(_bare_id(stage.env_id), n_eps)
+        seeds = eval_seeds(catalog.bare_id(stage.env_id), n_eps)
         n = min(int(self.cfg["num_envs"]), n_eps)
         envs = make_vector_env(stage.env_id, n, self.cfg, self.job.spec.env_id)
         t0 = time.monotonic()
