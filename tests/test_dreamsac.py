@@ -21,7 +21,7 @@ from agents.dreamsac.exploration import (AnnealedSymmetry, anneal_weight, scaled
                                          symmetry_reward)
 from agents.dreamsac.world_model import SlotDecoder, SlotHamiltonianDynamics, gaussian_kl
 from agents.dreamer.world_model import preprocess
-from ood_suite.evaluator.agent import ADAPT_A, ADAPT_B, EVALUATE, PRETRAIN
+from ood_suite.evaluator.agent import ADAPT_A, ADAPT_B, EVALUATE, PRETRAIN, SCRATCH
 
 OBS = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
 ACT = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -659,3 +659,168 @@ def test_savi_predictor_is_a_transformer_over_slots():
     # frozen with q_phi (Opt A / B): the predictor's parameters are posterior parameters
     post = {id(p) for p in dyn.posterior_parameters()}
     assert all(id(p) in post for p in dyn.predictor.parameters())
+
+
+# --- speed work (issue 16): the update computes what it computed before ------------------
+# recorded from the unchanged code (branch sac-speed at ab3b197), tiny preset, seed 0:
+# two updates per case (the second sees the first's optimiser step), then the sum of
+# every world-model and behaviour parameter
+_RECORDED_UPDATES = {
+    'pretrain': {
+        "metrics": [
+            {
+                'image_loss': 3392.76685, 'cont_loss': 0.608029008, 'dyn_loss': 24.0017319,
+                'rep_loss': 24.0017319, 'kl': 24.0017319, 'vr_loss': 1.94372082,
+                'model_loss': 3409.71948, 'model_grad_norm': 7413.44287, 'anneal_w': 0.5,
+                'rnd_pred_loss': 0.0162777882, 'rnd_reward_std': 0.0107621209,
+                'intr_rnd_term': 0.761895657, 'intr_sym_term': 0.954621673,
+                'intr_rnd_share': 0.443861336, 'intr_sym_std': 0.0810851893,
+                'intr_head_loss': 5.5412631, 'intr_reward_real': 1.71651721,
+                'intr_reward': 1.8317518e-05, 'actor_reg': 3.03824254e-06,
+                'intr_critic_loss': 11.0825262, 'intr_return': 8.08192344e-05,
+                'actor_grad_norm': 0.00023403934, 'intr_critic_grad_norm': 1.80722225,
+                'actor_loss': -0.000303188077, 'critic_loss': 11.0825262,
+                'actor_entropy': 1.1720401, 'intr_scale': 1,
+            },
+            {
+                'image_loss': 3389.96533, 'cont_loss': 0.704832673, 'dyn_loss': 23.2491589,
+                'rep_loss': 23.2491589, 'kl': 23.2491589, 'vr_loss': 1.94852483,
+                'model_loss': 3406.56836, 'model_grad_norm': 7409.76025, 'anneal_w': 0.5,
+                'rnd_pred_loss': 0.0199967716, 'rnd_reward_std': 0.0106640446,
+                'intr_rnd_term': 0.908101857, 'intr_sym_term': 0.887845874,
+                'intr_rnd_share': 0.505639315, 'intr_sym_std': 0.101960981,
+                'intr_head_loss': 5.54064274, 'intr_reward_real': 1.79594779,
+                'intr_reward': 4.05057363e-05, 'actor_reg': 3.38642212e-06,
+                'intr_critic_loss': 11.0822458, 'intr_return': 0.000172334519,
+                'actor_grad_norm': 0.00031301158, 'intr_critic_grad_norm': 1.51509941,
+                'actor_loss': -0.000339762511, 'critic_loss': 11.0822458,
+                'actor_entropy': 1.29294002, 'intr_scale': 1,
+            },
+        ],
+        "param_sum": 320.69477692945827,
+    },
+    'pretrain_separable': {
+        "metrics": [
+            {
+                'image_loss': 2827.64868, 'cont_loss': 0.771838367, 'dyn_loss': 24.2203846,
+                'rep_loss': 24.2203846, 'kl': 24.2203846, 'vr_loss': 1.94372082,
+                'model_loss': 2844.89673, 'model_grad_norm': 6779.20947, 'anneal_w': 0.5,
+                'rnd_pred_loss': 0.0111242644, 'rnd_reward_std': 0.00673347251,
+                'intr_rnd_term': 0.889846146, 'intr_sym_term': 0.792301476,
+                'intr_rnd_share': 0.528994083, 'intr_sym_std': 4.35894486,
+                'intr_head_loss': 5.5412631, 'intr_reward_real': 1.68214774,
+                'intr_reward': 2.13528983e-05, 'actor_reg': 7.25420523e-06,
+                'intr_critic_loss': 11.0825272, 'intr_return': 6.83867183e-05,
+                'actor_grad_norm': 0.000126055878, 'intr_critic_grad_norm': 1.19017673,
+                'actor_loss': -0.000208547412, 'critic_loss': 11.0825272,
+                'actor_entropy': 1.3099246, 'intr_scale': 1,
+            },
+            {
+                'image_loss': 2824.80347, 'cont_loss': 0.674370289, 'dyn_loss': 23.2179966,
+                'rep_loss': 23.2179966, 'kl': 23.2179966, 'vr_loss': 1.94851255,
+                'model_loss': 2841.35693, 'model_grad_norm': 6774.4707, 'anneal_w': 0.5,
+                'rnd_pred_loss': 0.0129301939, 'rnd_reward_std': 0.00835031954,
+                'intr_rnd_term': 0.810762763, 'intr_sym_term': 0.569636464,
+                'intr_rnd_share': 0.587339342, 'intr_sym_std': 4.0198822,
+                'intr_head_loss': 5.54071283, 'intr_reward_real': 1.38039935,
+                'intr_reward': 3.70163652e-05, 'actor_reg': 1.06157195e-05,
+                'intr_critic_loss': 11.0823727, 'intr_return': 0.000143678437,
+                'actor_grad_norm': 0.000215367705, 'intr_critic_grad_norm': 1.45716131,
+                'actor_loss': -0.000366259366, 'critic_loss': 11.0823727,
+                'actor_entropy': 1.40387547, 'intr_scale': 1,
+            },
+        ],
+        "param_sum": 330.95233872531645,
+    },
+    'scratch': {
+        "metrics": [
+            {
+                'image_loss': 3392.76685, 'cont_loss': 0.608029008, 'dyn_loss': 24.0017319,
+                'rep_loss': 24.0017319, 'kl': 24.0017319, 'reward_loss': 5.54126358,
+                'vr_loss': 1.94372082, 'model_loss': 3415.2605,
+                'model_grad_norm': 7413.44287, 'extr_reward': 4.96171288e-06,
+                'actor_reg': 3.03824254e-06, 'extr_critic_loss': 11.0825262,
+                'extr_return': 2.11737297e-05, 'actor_grad_norm': 0.000233512183,
+                'extr_critic_grad_norm': 1.71432436, 'actor_loss': -0.000248558528,
+                'critic_loss': 11.0825262, 'actor_entropy': 1.1720401, 'extr_scale': 1,
+            },
+            {
+                'image_loss': 3389.96533, 'cont_loss': 0.704832673, 'dyn_loss': 23.2491589,
+                'rep_loss': 23.2491589, 'kl': 23.2491589, 'reward_loss': 5.54068565,
+                'vr_loss': 1.94852483, 'model_loss': 3412.10913,
+                'model_grad_norm': 7409.76074, 'extr_reward': 5.19077912e-06,
+                'actor_reg': 3.38642235e-06, 'extr_critic_loss': 11.0821133,
+                'extr_return': 2.41681282e-05, 'actor_grad_norm': 0.000312173943,
+                'extr_critic_grad_norm': 1.50329113, 'actor_loss': -0.000218015368,
+                'critic_loss': 11.0821133, 'actor_entropy': 1.29293978, 'extr_scale': 1,
+            },
+        ],
+        "param_sum": 320.3201619816871,
+    },
+    'pretrain_chunked_sep': {
+        "metrics": [
+            {
+                'image_loss': 2827.64868, 'cont_loss': 0.771838367, 'dyn_loss': 24.2203846,
+                'rep_loss': 24.2203846, 'kl': 24.2203846, 'vr_loss': 1.94372082,
+                'model_loss': 2844.89673, 'model_grad_norm': 6779.20947, 'anneal_w': 0.5,
+                'rnd_pred_loss': 0.0111242644, 'rnd_reward_std': 0.00673347251,
+                'intr_rnd_term': 0.889846146, 'intr_sym_term': 0.792301476,
+                'intr_rnd_share': 0.528994083, 'intr_sym_std': 4.35894486,
+                'intr_head_loss': 5.5412631, 'intr_reward_real': 1.68214774,
+                'intr_reward': 2.13528983e-05, 'intr_critic_loss': 11.0825272,
+                'intr_return': 6.83867183e-05, 'actor_reg': 7.25420432e-06,
+                'actor_grad_norm': 0.000126055878, 'intr_critic_grad_norm': 1.19017673,
+                'actor_loss': -0.000208547397, 'critic_loss': 11.0825272,
+                'actor_entropy': 1.3099246, 'intr_scale': 1,
+            },
+            {
+                'image_loss': 2824.80347, 'cont_loss': 0.674370289, 'dyn_loss': 23.2179966,
+                'rep_loss': 23.2179966, 'kl': 23.2179966, 'vr_loss': 1.94851255,
+                'model_loss': 2841.35693, 'model_grad_norm': 6774.4707, 'anneal_w': 0.5,
+                'rnd_pred_loss': 0.0129301939, 'rnd_reward_std': 0.00835031954,
+                'intr_rnd_term': 0.810762763, 'intr_sym_term': 0.569636464,
+                'intr_rnd_share': 0.587339342, 'intr_sym_std': 4.0198822,
+                'intr_head_loss': 5.54071283, 'intr_reward_real': 1.38039935,
+                'intr_reward': 3.70163652e-05, 'intr_critic_loss': 11.0823727,
+                'intr_return': 0.000143678437, 'actor_reg': 1.06157204e-05,
+                'actor_grad_norm': 0.000215367691, 'intr_critic_grad_norm': 1.45716131,
+                'actor_loss': -0.000366259337, 'critic_loss': 11.0823727,
+                'actor_entropy': 1.40387547, 'intr_scale': 1,
+            },
+        ],
+        "param_sum": 330.9523387176345,
+    },
+}
+
+_UPDATE_CASES = {
+    "pretrain": ({}, PRETRAIN),
+    "pretrain_separable": ({"ham_separable": True}, PRETRAIN),
+    "scratch": ({}, SCRATCH),
+    "pretrain_chunked_sep": ({"ham_separable": True, "imag_chunk": 8, "imag_starts": 24},
+                             PRETRAIN),
+}
+
+
+@pytest.mark.parametrize("case", list(_UPDATE_CASES))
+def test_fixed_seed_updates_give_the_recorded_losses(case):
+    """Issue 16 made the update cheaper without changing what it computes: two seeded
+    updates reproduce the metrics recorded from the code before that work (float
+    tolerance: kernels may sum in another order). Covers the tiny preset's general H
+    (Euler training, explicit leapfrog imagination), the small preset's separable H
+    (the carried leapfrog cache), the extrinsic phase and imagination in chunks."""
+    kw, phase = _UPDATE_CASES[case]
+    torch.manual_seed(0)
+    agent = tiny(seed=0, **kw)
+    agent.begin_phase(phase)
+    if phase == PRETRAIN:
+        agent.t_anneal, agent.env_steps = 100, 50         # w = 0.5: RND and |ΔH| both
+    want = _RECORDED_UPDATES[case]
+    for i, expected in enumerate(want["metrics"]):
+        got = agent.train(batch(seed=i, reward=phase != PRETRAIN))
+        assert set(got) == set(expected), (i, set(got) ^ set(expected))
+        for k, v in expected.items():
+            assert got[k] == pytest.approx(v, rel=1e-4, abs=1e-9), (i, k, got[k], v)
+    with torch.no_grad():
+        total = sum(float(p.double().sum()) for p in
+                    list(agent.wm.parameters()) + list(agent.behavior.parameters()))
+    assert total == pytest.approx(want["param_sum"], rel=1e-6)
