@@ -47,9 +47,11 @@ class BasicBlock(nn.Module):
             self.short = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), _gn(cout))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = F.relu(self.n1(self.conv1(x)))
+        # in place where autograd allows it (GroupNorm's backward reads its input, not its
+        # output): two fewer feature-map allocations per block
+        y = F.relu_(self.n1(self.conv1(x)))
         y = self.n2(self.conv2(y))
-        return F.relu(y + (x if self.short is None else self.short(x)))
+        return F.relu_(y.add_(x if self.short is None else self.short(x)))
 
 
 def sinusoidal_2d(h: int, w: int, dim: int) -> torch.Tensor:
@@ -71,8 +73,12 @@ class ResNetTrunk(nn.Module):
     def __init__(self, width: int = 64, stages: int = 2, image_size: int = 64,
                  out: int = 128, channels: int = 3):
         super().__init__()
+        # ResNet's stem is conv → norm → ReLU → max pool; the ReLU runs after the pool here:
+        # max pooling commutes with a non-decreasing function, so the output is the same and
+        # the gradient too (up to ties among pooled values), with the ReLU and its
+        # backward on a map 4x smaller (the parameters' names are unchanged)
         self.stem = nn.Sequential(nn.Conv2d(channels, width, 7, 2, 3, bias=False), _gn(width),
-                                  nn.ReLU(), nn.MaxPool2d(3, 2, 1))
+                                  nn.MaxPool2d(3, 2, 1), nn.ReLU(inplace=True))
         blocks, cin = [], width
         for s in range(stages):
             cout = width * 2 ** s
