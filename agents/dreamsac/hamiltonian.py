@@ -80,8 +80,32 @@ def pair_invariants(x: Tensor, v: Optional[Tensor], n_rbf: int = 16, r_max: floa
     in the distance).
     """
     r = x.unsqueeze(-3) - x.unsqueeze(-2)                          # r[i, j] = x_j - x_i
+    return pair_invariants_of(r, v, n_rbf, r_max, eps)
+
+
+_PAIRS: dict = {}
+
+
+def _unordered_pairs(n: int, device) -> tuple[Tensor, Tensor, Tensor]:
+    """(lo, hi) of the N(N+1)/2 pairs lo ≤ hi, and for each ordered pair (i, j), row-major,
+    the index of {i, j} among them. Cached per (n, device): built once, no host sync later."""
+    key = (n, str(device))
+    if key not in _PAIRS:
+        lo, hi = torch.triu_indices(n, n, device=device)
+        rank = torch.arange(lo.shape[0], device=device)
+        index = torch.empty(n, n, dtype=torch.long, device=device)
+        index[lo, hi] = rank
+        index[hi, lo] = rank
+        _PAIRS[key] = (lo, hi, index.flatten())
+    return _PAIRS[key]
+
+
+def pair_invariants_of(r: Tensor, v: Optional[Tensor], n_rbf: int = 16, r_max: float = 5.0,
+                       eps: float = 1e-2) -> Tensor:
+    """:func:`pair_invariants` from the pair offsets ``r [..., N, N, 3]`` (r[i, j] = x_j −
+    x_i), or, without momenta, from any list of offsets ``[..., P, 3]``."""
     d = torch.sqrt((r * r).sum(-1, keepdim=True) + eps)
-    centres = torch.linspace(0.0, r_max, n_rbf, device=x.device, dtype=x.dtype)
+    centres = torch.linspace(0.0, r_max, n_rbf, device=r.device, dtype=r.dtype)
     gamma = (n_rbf / r_max) ** 2
     feats = [torch.exp(-gamma * (d - centres) ** 2), d]
     if v is not None:
@@ -107,14 +131,24 @@ class LieSelfAttention(nn.Module):
             self.pair_logit = nn.Linear(pair_width, heads)
             self.pair_value = nn.Linear(pair_width, width)
 
-    def forward(self, h: Tensor, e: Optional[Tensor]) -> Tensor:
+    def pair_weights(self) -> tuple[Tensor, Tensor]:
+        """pair_logit and pair_value as one linear map ``[heads + width, pair_width]``."""
+        return (torch.cat([self.pair_logit.weight, self.pair_value.weight], 0),
+                torch.cat([self.pair_logit.bias, self.pair_value.bias], 0))
+
+    def forward(self, h: Tensor, e: Optional[Tensor],
+                pair: Optional[tuple[Tensor, Tensor]] = None) -> Tensor:
+        """``e``: the pair embeddings ``[..., N, N, pair_width]``; or ``pair``: their
+        projections (pair_logit(e), pair_value(e)) when the caller computed them."""
         *b, n, w = h.shape
         Q, K, V = self.qkv(self.norm1(h)).view(*b, n, 3, self.heads, self.dh).unbind(-3)
         logits = torch.einsum("...ihd,...jhd->...hij", Q, K) / math.sqrt(self.dh)
         vals = V.unsqueeze(-4)                                          # [..., 1, j, h, d]
-        if e is not None:
-            logits = logits + self.pair_logit(e).movedim(-1, -3)        # [..., h, i, j]
-            vals = vals + self.pair_value(e).view(*b, n, n, self.heads, self.dh)
+        if pair is None and e is not None:
+            pair = self.pair_logit(e), self.pair_value(e)
+        if pair is not None:
+            logits = logits + pair[0].movedim(-1, -3)                   # [..., h, i, j]
+            vals = vals + pair[1].view(*b, n, n, self.heads, self.dh)
         attn = torch.softmax(logits, dim=-1)
         vals = vals.expand(*b, n, n, self.heads, self.dh)
         msg = torch.einsum("...hij,...ijhd->...ihd", attn, vals).reshape(*b, n, w)
@@ -152,6 +186,37 @@ class InvariantEnergyNet(nn.Module):
         self.head = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, width), nn.SiLU(),
                                   nn.Linear(width, 1))
 
+    def _pair_projections(self, feats: Tensor, gather=None) -> list[tuple[Tensor, Tensor]]:
+        """Every block's (pair_logit(e), pair_value(e)) of the pair embedding
+        e = pair_embed(feats), in one matmul: the blocks read e only through those linear
+        maps, so they are composed with pair_embed's last linear layer, and e (the widest
+        tensor of the net, N² rows) is never formed. The same function (up to float
+        rounding); the parameters are unchanged. ``gather`` maps the projections of
+        ``feats``' rows to the ordered pairs (:meth:`_symmetric_pair_projections`)."""
+        last = self.pair_embed[-1]
+        hidden = self.pair_embed[:-1](feats)
+        ws, bs = zip(*(blk.pair_weights() for blk in self.blocks))
+        w_blocks, b_blocks = torch.cat(ws, 0), torch.cat(bs, 0)
+        out = nn.functional.linear(hidden, w_blocks @ last.weight,
+                                   w_blocks @ last.bias + b_blocks)
+        if gather is not None:
+            out = gather(out)
+        sizes = [s for blk in self.blocks for s in (blk.heads, blk.heads * blk.dh)]
+        parts = out.split(sizes, -1)
+        return [(parts[2 * i], parts[2 * i + 1]) for i in range(len(self.blocks))]
+
+    def _symmetric_pair_projections(self, x: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """:meth:`_pair_projections` of a potential (no momenta): its pair invariants are
+        the distance features, the same for (i, j) and (j, i) (|x_j − x_i| = |x_i − x_j|
+        exactly), so the pair network runs on the N(N+1)/2 unordered pairs and its output
+        is gathered to the N² ordered ones. The same values; a gradient is summed over a
+        pair's two orders in another order of floating-point additions."""
+        n = x.shape[-2]
+        lo, hi, full = _unordered_pairs(n, x.device)
+        feats = pair_invariants_of(x[..., hi, :] - x[..., lo, :], None, self.n_rbf, self.r_max)
+        return self._pair_projections(feats, lambda out: out.index_select(-2, full)
+                                      .unflatten(-2, (n, n)))
+
     def forward(self, q: Tensor, p: Optional[Tensor] = None) -> Tensor:
         with _no_autocast(q):
             q = q.float()
@@ -165,9 +230,14 @@ class InvariantEnergyNet(nn.Module):
                 if k:
                     node.append((v * v).sum(-1, keepdim=True))
             h = self.embed(torch.cat(node, -1))
-            e = self.pair_embed(pair_invariants(x, v, self.n_rbf, self.r_max)) if k else None
-            for blk in self.blocks:
-                h = blk(h, e)
+            if not k:
+                pairs = [None] * len(self.blocks)
+            elif v is None:
+                pairs = self._symmetric_pair_projections(x)
+            else:
+                pairs = self._pair_projections(pair_invariants(x, v, self.n_rbf, self.r_max))
+            for blk, pair in zip(self.blocks, pairs):
+                h = blk(h, None, pair)
             return self.head(h.mean(-2)).squeeze(-1)
 
 
