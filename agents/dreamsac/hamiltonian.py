@@ -229,7 +229,7 @@ class InvariantEnergyNet(nn.Module):
                 node.append(sig)
                 if k:
                     node.append((v * v).sum(-1, keepdim=True))
-            h = self.embed(torch.cat(node, -1))
+            h = self.embed(torch.cat(node, -1) if len(node) > 1 else node[0])
             if not k:
                 pairs = [None] * len(self.blocks)
             elif v is None:

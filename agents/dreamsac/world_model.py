@@ -395,7 +395,9 @@ class ViewpointLoss(nn.Module):
         if self.scale == 0 or not any(p.requires_grad for p in wm.encoder.parameters()):
             return torch.zeros((), device=data["image"].device), {}
         a, b = self.views(data["image"])
-        za = wm.dynamics.encode_frames(wm.embed(a)).flatten(1)
-        zb = wm.dynamics.encode_frames(wm.embed(b)).flatten(1)
+        # both views in one pass of the trunk and the slot attention (every frame is
+        # encoded on its own: the same values as two passes, with half the calls)
+        z = wm.dynamics.encode_frames(wm.embed(torch.cat([a, b], 0))).flatten(1)
+        za, zb = z.chunk(2, 0)
         loss = info_nce(za, zb, self.tau)
         return self.scale * loss, {"vr_loss": loss.detach()}
