@@ -181,3 +181,13 @@ def test_a_row_written_under_an_older_key_rule_is_found_under_the_current_key(tm
     db = ResultsStore(str(tmp_path / "b.sqlite"))
     assert A.import_into(db, str(arch)) == (1, [])
     assert db.get(job.key)["return_mean"] == 1.5
+    # a store of that older rule exports under the current key, not as a second row
+    old = ResultsStore(str(tmp_path / "old.sqlite"))
+    stale = {**job.to_dict(), "config_hash": "0" * 16}
+    old.mark_running(tuple(stale[c] for c in A.KEY_COLUMNS), stale)
+    old.mark_done(tuple(stale[c] for c in A.KEY_COLUMNS),
+                  {"metrics": {"return_mean": 1.5, "episodes": 2, "returns": [1.5, 1.5]},
+                   "phases": [{"phase": "pretrain", "env_steps": 120}]})
+    rep = A.export(old.rows(), str(arch))
+    assert (rep.added, rep.unchanged, rep.conflicts) == (0, 1, [])
+    assert [r["config_hash"] for r in A.read(str(arch))[0]] == [job.config_hash]

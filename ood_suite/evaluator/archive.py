@@ -131,7 +131,7 @@ def archived(row: Mapping[str, Any], command: str | None = None) -> dict[str, An
     out["command"] = portable_command(row.get("command") or recorded or command)
     if isinstance(out["config"], Mapping):
         out["config"] = {k: v for k, v in out["config"].items() if k != "command"}
-    return finite(out)
+    return finite(rekeyed(out))     # a store written under an older key rule exports as now
 
 
 def path_for(directory: str, row: Mapping[str, Any]) -> str:
