@@ -16,11 +16,12 @@ arithmetic. This script answers it on the machine it runs on:
 4. the process time of one update, and the floor: FLOPs / kernel rate, i.e. the time the
    arithmetic takes at the measured rates with zero overhead around it.
 
-    OMP_NUM_THREADS=1 python bench/update_floor.py [--anchor-s 23.4]
+    OMP_NUM_THREADS=1 python bench/update_floor.py [--anchor-ratio 1.24]
 
-``--anchor-s`` (dreamerv3-torch's s/update from ../shared/anchors/anchor_dreamer_speed.py,
-measured beside it) adds the target (half of it) to the table. Writes
-bench/results/update_floor.json.
+``--anchor-ratio`` (dreamerv3-torch's time over ours, from
+../shared/anchors/anchor_dreamer_speed.py run beside it) adds the best ratio an exact
+rewrite could reach: that ratio over the floor's fraction of our update (all overhead
+gone). Writes bench/results/update_floor.json.
 """
 from __future__ import annotations
 
@@ -160,8 +161,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--length", type=int, default=64)
-    ap.add_argument("--anchor-s", type=float, default=None,
-                    help="dreamerv3-torch's s/update measured beside this run")
+    ap.add_argument("--anchor-ratio", type=float, default=None,
+                    help="dreamerv3-torch's time / ours, measured beside this run")
     ap.add_argument("--conv-batch", type=int, default=1024, help="images per conv timing")
     ap.add_argument("--json", default=str(HERE / "results" / "update_floor.json"))
     args = ap.parse_args(argv)
@@ -184,7 +185,7 @@ def main(argv=None) -> int:
            "conv_layers_gflop": conv_gflop,
            "conv_gflops": conv, "allocation_32MiB": alloc,
            "floor_s": floor, "floor_fraction": floor / update_s,
-           "anchor_s": args.anchor_s, "threads": torch.get_num_threads(),
+           "anchor_ratio": args.anchor_ratio, "threads": torch.get_num_threads(),
            "torch": torch.__version__, "cpu": os.uname().machine}
     Path(args.json).write_text(json.dumps(res, indent=1))
     print(f"one update, process time: {update_s:.2f} s")
@@ -198,9 +199,9 @@ def main(argv=None) -> int:
           f"{alloc['preallocated_ms']:.1f} ms into a preallocated one")
     print(f"floor (arithmetic at these rates, nothing else): {floor:.2f} s = "
           f"{100 * floor / update_s:.0f} % of the update")
-    if args.anchor_s:
-        print(f"target (half of dreamerv3-torch's {args.anchor_s:.2f} s): "
-              f"{args.anchor_s / 2:.2f} s; floor / target = {2 * floor / args.anchor_s:.2f}")
+    if args.anchor_ratio:
+        print(f"dreamerv3-torch / ours now {args.anchor_ratio:.2f}x; with no overhead at all "
+              f"at most {args.anchor_ratio * update_s / floor:.2f}x (the issue asks for 2x)")
     return 0
 
 
