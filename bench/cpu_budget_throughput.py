@@ -105,8 +105,11 @@ def main(argv=None) -> int:
             ref = ref or rate
             summary[key] = {"env_steps_per_s": rate, "updates_per_s": upd}
             print(f"| {agent} | {revs[str(code)]} | {rate:.2f} | {upd:.3f} | {rate / ref:.2f}× |")
-    Path(args.json).write_text(json.dumps({"args": vars(args), "revs": revs, "runs": runs,
-                                           "summary": summary}, indent=1))
+    # the checkouts by commit, not by this machine's paths
+    saved = {k: v for k, v in vars(args).items() if k != "json"}
+    saved["code"] = [revs[str(c)] for c in codes]
+    Path(args.json).write_text(json.dumps({"args": saved, "runs": runs, "summary": summary},
+                                          indent=1))
     return 0
 
 
