@@ -42,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import gymnasium as gym  # noqa: E402
 
 from agents.dreamer.agent import DreamerV3  # noqa: E402
+from dreamer_speed import batch_for  # noqa: E402  (bench/ is this script's folder)
 from ood_suite.evaluator.agent import SCRATCH  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -64,14 +65,7 @@ def make_agent(batch: int, length: int) -> tuple[DreamerV3, dict]:
     agent = DreamerV3(obs, act, {"preset": "paper", "batch_size": batch, "seq_len": length,
                                  "device": "cpu"})
     agent.begin_phase(SCRATCH)
-    rng = np.random.default_rng(0)
-    data = {"obs": rng.integers(0, 256, (batch, length, 64, 64, 3), dtype=np.uint8),
-            "action": rng.uniform(-1, 1, (batch, length, 6)).astype(np.float32),
-            "is_first": np.zeros((batch, length), bool),
-            "is_terminal": np.zeros((batch, length), bool),
-            "reward": rng.normal(size=(batch, length)).astype(np.float32)}
-    data["is_first"][:, 0] = True
-    return agent, data
+    return agent, batch_for(agent.cfg, 6)
 
 
 def update_flops(agent, data) -> dict[str, float]:
