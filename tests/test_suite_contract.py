@@ -1,6 +1,7 @@
 """The first hour of a researcher with the suite: identity kwargs, ended episodes, pickling,
 vector envs, clean exits, the paper camera (issue 19)."""
 import copy
+import os
 import pickle
 import subprocess
 import sys
@@ -136,8 +137,10 @@ def test_an_env_pickles_before_its_first_reset():
 # ---- vector envs after the parent rendered; a clean exit ------------------------------------
 VEC_SCRIPT = textwrap.dedent("""
     import sys, gymnasium as gym, ood_suite
+    from ood_suite.envs import base
     if __name__ == "__main__":
         gym.make("OOD/ReacherHard-Train-v0").reset(seed=0)   # the parent holds a GL context
+        print("fork-safe GL:", base._GL_FORK_SAFE, flush=True)
         kwargs = {} if sys.argv[1] == "default" else {"vectorization_mode": "async"}
         envs = gym.make_vec("OOD/ReacherHard-UnseenView-v0", 2, **kwargs)
         try:
@@ -149,19 +152,30 @@ VEC_SCRIPT = textwrap.dedent("""
 """)
 
 
-def _run(code, *args, timeout=120):
+def _run(code, *args, timeout=120, env=None):
     return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
-                          timeout=timeout)
+                          timeout=timeout, env=None if env is None else {**os.environ, **env})
 
 
 def test_make_vec_default_runs_async_workers_after_the_parent_rendered():
     out = _run(VEC_SCRIPT, "default")
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.strip() == "AsyncVectorEnv (2, 64, 64, 3) True"
+    assert out.stdout.strip().splitlines()[-1] == "AsyncVectorEnv (2, 64, 64, 3) True"
 
 
-def test_forked_workers_of_a_rendering_parent_raise_instead_of_hanging():
-    out = _run(VEC_SCRIPT, "async", timeout=90)   # the old code hung here until the timeout
+def test_forked_async_workers_render_after_the_parent_rendered_with_software_mesa():
+    # Gymnasium's own AsyncVectorEnv with Linux's default start method, fork: the old code
+    # hung here until the timeout (llvmpipe's raster threads do not exist in the child)
+    out = _run(VEC_SCRIPT, "async", timeout=90)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines() == ["fork-safe GL: True",
+                                               "AsyncVectorEnv (2, 64, 64, 3) True"]
+
+
+def test_forked_workers_of_a_gl_that_does_not_survive_fork_raise_instead_of_hanging():
+    # llvmpipe with raster threads is what hangs in a forked child: a clear error instead
+    out = _run(VEC_SCRIPT, "async", timeout=90, env={"LP_NUM_THREADS": "2"})
+    assert "fork-safe GL: False" in out.stdout
     assert out.returncode != 0
     assert "forked from one that had already rendered" in out.stderr
 

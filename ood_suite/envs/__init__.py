@@ -6,7 +6,8 @@ from typing import Any
 
 from ood_suite import catalog
 
-# the start methods whose workers begin without the parent's GL state (fork's would hang)
+# the start methods whose workers begin without the parent's GL state (a fork child of a
+# process holding a GPU's EGL context is not known to render; envs/base.py)
 SAFE_START_METHODS = ("spawn", "forkserver")
 
 
@@ -32,7 +33,7 @@ def _make_worker_env(env_id: str, kwargs: dict[str, Any]):
 
 def make_vector_env(num_envs: int, env_id: str, *, context: str = "spawn", **kwargs: Any):
     """``gym.make_vec(id, n)``: an ``AsyncVectorEnv`` of ``n`` workers started with
-    ``context`` ("spawn" or "forkserver"; "fork" hangs once this process has rendered).
+    ``context`` ("spawn" or "forkserver": safe whatever GL the process rendered with).
 
     Gymnasium's own default for ``make_vec`` is a ``SyncVectorEnv``: pixel envs spend their
     time rendering, which parallel workers do at once. ``vectorization_mode="sync"`` or

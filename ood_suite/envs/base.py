@@ -38,23 +38,41 @@ def _rearm_exit_hook() -> None:
     atexit.register(_close_open_envs)
 
 
-# A process that forks after it made an EGL context leaves its child a GL state that is
-# not usable there: the child's first render blocks forever (software Mesa). The pid that
-# made the first context is inherited by a forked child, which then refuses to render
-# with a clear error instead of hanging. spawn / forkserver children start clean.
-_GL_PID: int | None = None
-_FORKED_AFTER_GL = False
+# Forking after GL: software Mesa (llvmpipe) rasterises on worker threads, which a forked
+# child does not inherit; its first render then waits for them forever. With
+# LP_NUM_THREADS=0 (``import ood_suite`` sets it unless the user did) llvmpipe rasterises on
+# the calling thread and a forked child renders like any process, for the same CPU time
+# per step (a lone env with a spare core loses up to 1.24x wall: bench/render_threads.py). Any other GL (a GPU driver, llvmpipe with threads) is not
+# known to survive a fork: a child forked after it refuses to render with a clear error
+# instead of hanging. spawn / forkserver children start clean either way.
+_GL_FORK_SAFE: bool | None = None  # None before the first context; then: survives a fork?
+_FORKED_AFTER_GL = False           # this is a child forked after a GL that does not
 
 
 def _after_fork_in_child() -> None:
     global _FORKED_AFTER_GL
-    _FORKED_AFTER_GL = _FORKED_AFTER_GL or _GL_PID is not None
+    _FORKED_AFTER_GL = _FORKED_AFTER_GL or _GL_FORK_SAFE is False
 
 
 os.register_at_fork(after_in_child=_after_fork_in_child)
 
-FORK_ERROR = ("this process was forked from one that had already rendered (it holds an EGL "
-              "context), so rendering here would hang; start workers with 'spawn' or "
+
+def _gl_survives_fork() -> bool:
+    """Whether the current GL context's driver is llvmpipe without raster threads (the one
+    GL measured to survive a fork). Called with the process's first context current."""
+    try:
+        from OpenGL import GL
+        renderer = GL.glGetString(GL.GL_RENDERER) or b""
+        threads = [open(f"/proc/self/task/{t}/comm").read()
+                   for t in os.listdir("/proc/self/task")]
+    except Exception:           # no current context, no PyOpenGL, no /proc: not known safe
+        return False
+    return b"llvmpipe" in renderer and not any(t.startswith("llvmpipe") for t in threads)
+
+
+FORK_ERROR = ("this process was forked from one that had already rendered with a GL that "
+              "does not survive a fork (a GPU driver, or llvmpipe with LP_NUM_THREADS other "
+              "than 0), so rendering here would hang; start workers with 'spawn' or "
               "'forkserver': gym.make_vec(id, n) (the suite's vector entry point does), or "
               "gym.make_vec(id, n, vectorization_mode='async', vector_kwargs={'context': "
               "'spawn'}), or multiprocessing.set_start_method('spawn')")
@@ -62,17 +80,18 @@ FORK_ERROR = ("this process was forked from one that had already rendered (it ho
 
 def gl_started() -> None:
     """Called by a family just before it makes a GL context (first render of an env)."""
-    global _GL_PID
     if _FORKED_AFTER_GL:
         raise RuntimeError(FORK_ERROR)
-    if _GL_PID is None:
-        _GL_PID = os.getpid()
 
 
 def gl_made(env: "OODEnv") -> None:
-    """Called by a family right after it made a GL context: the GL libraries have just
-    registered their exit hooks (mujoco.egl's eglTerminate among them), so ours goes after
-    them and runs first."""
+    """Called by a family right after it made a GL context (still current). The first one
+    tells whether this GL survives a fork; and the GL libraries have just registered their
+    exit hooks (mujoco.egl's eglTerminate among them), so ours goes after them and runs
+    first."""
+    global _GL_FORK_SAFE
+    if _GL_FORK_SAFE is None:
+        _GL_FORK_SAFE = _gl_survives_fork()
     _OPEN_ENVS.add(env)
     _rearm_exit_hook()
 

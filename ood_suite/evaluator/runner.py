@@ -151,8 +151,8 @@ def make_vector_env(env_id: str, num_envs: int, config: Mapping[str, Any],
                     target_env_id: str | None = None):
     """A Gymnasium vector env with autoreset disabled (the runner resets with its seeds).
 
-    One env runs in-process; several run in ``spawn`` subprocesses (``fork`` hangs once
-    the parent holds an EGL context).
+    One env runs in-process; several run in ``spawn`` subprocesses (a ``fork`` child of a
+    process holding a GPU's EGL context is not known to render).
     """
     import gymnasium as gym
     from gymnasium.vector import AutoresetMode
