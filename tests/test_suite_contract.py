@@ -180,6 +180,22 @@ def test_forked_workers_of_a_gl_that_does_not_survive_fork_raise_instead_of_hang
     assert "forked from one that had already rendered" in out.stderr
 
 
+def test_frames_are_the_same_whether_llvmpipe_rasterises_on_threads_or_not():
+    # LP_NUM_THREADS=0 (the suite's default since it makes fork safe) changes no observation
+    code = textwrap.dedent("""
+        import hashlib, numpy as np, gymnasium as gym, ood_suite
+        h = hashlib.sha256()
+        for env_id in ("OOD/WalkerWalk-UnseenView-v0", "OOD/FetchPush-Train-v0"):
+            env = gym.make(env_id)
+            h.update(env.reset(seed=3)[0].tobytes())
+            for a in np.random.default_rng(0).uniform(-1, 1, (10,) + env.action_space.shape):
+                h.update(env.step(a.astype(np.float32))[0].tobytes())
+        print(h.hexdigest())
+    """)
+    digests = {_run(code, env={"LP_NUM_THREADS": n}).stdout.strip() for n in ("0", "2")}
+    assert len(digests) == 1 and len(digests.pop()) == 64
+
+
 def test_a_process_using_dmc_and_fetch_envs_exits_without_tracebacks():
     code = textwrap.dedent("""
         import gymnasium as gym, ood_suite
