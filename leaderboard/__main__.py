@@ -78,9 +78,8 @@ def run_table(name: str, ctx, *, run: bool, backend_factory=None, executor=None,
               "measured": 0, "measurement_failed": 0, "unavailable_cells": 0,
               "code_versions": {}}
     versions = counts["code_versions"]     # agent (or measurement kind) -> code version
-    resolved = []
-    if hasattr(mod, "cells"):
-        resolved = grid.resolve_cells(mod.cells(ctx), ctx.budget, ctx.seeds, ctx.extra)
+    resolved = grid.resolve_cells(mod.cells(ctx), ctx.budget, ctx.seeds, ctx.extra)
+    if resolved:
         counts["unavailable_cells"] = sum(1 for r in resolved if r.reason)
         versions.update((j.spec.agent, j.code_version) for j in grid.all_jobs(resolved))
         if run:
@@ -98,25 +97,17 @@ def run_table(name: str, ctx, *, run: bool, backend_factory=None, executor=None,
         rows = [ctx.store.get(j.key) for j in grid.all_jobs(resolved)]
         counts["stored_wall_s"] = sum(r["wall_s"] or 0.0 for r in rows
                                       if r is not None and r["status"] == "done")
-    meas = []
-    if hasattr(mod, "measurements"):
-        meas = mod.measurements(ctx, resolved) if name == "table10" else mod.measurements(ctx)
+    meas = mod.measurements(ctx, resolved)
+    if meas:
         counts["measurements"] = len(meas)
-        if meas:
-            versions["measurement jobs"] = f"leaderboard {grid.LEADERBOARD_VERSION}"
+        versions["measurement jobs"] = f"leaderboard {grid.LEADERBOARD_VERSION}"
         from ood_suite.evaluator import protocols as P
         versions.update((a, P.code_version(grid.agent_class(a))) for m in meas
                         for a in m.requires if grid.agent_unavailable(a) is None)
         if run:
             mc = grid.run_measurements(meas, ctx.mstore, executor=executor)
             counts["measured"], counts["measurement_failed"] = mc["ran"], mc["failed"]
-    if name == "table10":
-        out = mod.render(ctx, resolved, meas)
-    elif name == "table11":
-        out = mod.render(ctx, meas)
-    else:
-        out = mod.render(ctx, resolved)
-    return out, counts
+    return mod.render(ctx, resolved, meas), counts
 
 
 def _rel(path: str, start_dir: str) -> str:

@@ -1,4 +1,14 @@
-"""What the table modules share: the run context and the return-table builder."""
+"""What the table modules share: the run context, the table interface and the return-table
+builder.
+
+Every table module (``leaderboard/<name>.py``) has the same three functions, which
+``run_table`` calls in this order:
+
+- ``cells(ctx) -> list[Cell]``: the evaluator jobs it reads (``no_cells`` if none);
+- ``measurements(ctx, resolved) -> list[Measurement]``: the measurement jobs it reads,
+  given its resolved cells (``no_measurements`` if none);
+- ``render(ctx, resolved, measurements) -> TableOutput``.
+"""
 from __future__ import annotations
 
 import os
@@ -8,6 +18,16 @@ from typing import Any, Callable, Mapping, Sequence
 from leaderboard import render as R
 from leaderboard import stats as S
 from leaderboard.grid import CellResult, ResolvedCell, read_cell
+
+
+def no_cells(ctx: "Context") -> list:
+    """``cells`` of a table that reads no evaluator jobs."""
+    return []
+
+
+def no_measurements(ctx: "Context", resolved: Sequence[ResolvedCell]) -> list:
+    """``measurements`` of a table that reads no measurement jobs."""
+    return []
 
 
 @dataclass

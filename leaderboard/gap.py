@@ -23,7 +23,7 @@ import numpy as np
 
 from leaderboard import render as R
 from leaderboard import stats as S
-from leaderboard.common import (Context, camera_note, cell_text,
+from leaderboard.common import (Context, camera_note, cell_text, no_measurements,
                                 describe_cells, dmc_scale, missing_reason, read_all,
                                 protocol_ambiguity, short_env)
 from leaderboard.grid import Cell
@@ -125,7 +125,10 @@ def _aggregates(ctx: Context, results, ood: list[str]) -> tuple[list[str], list[
     return lines, figs, summary
 
 
-def render(ctx: Context, resolved) -> R.TableOutput:
+measurements = no_measurements
+
+
+def render(ctx: Context, resolved, measurements_) -> R.TableOutput:
     from ood_suite import catalog
     all_envs = envs(tasks_of(ctx))
     results = read_all(ctx, resolved)

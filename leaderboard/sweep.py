@@ -10,7 +10,7 @@ from typing import Any, Callable, Sequence
 
 from leaderboard import render as R
 from leaderboard.common import (Context, cell_text, describe_cells, dmc_scale, estimate,
-                                paper_lookup, read_all)
+                                no_measurements, paper_lookup, read_all)
 from leaderboard.grid import Cell
 
 
@@ -79,13 +79,13 @@ def render(ctx: Context, resolved, *, name: str, title: str, rows: Sequence[Row]
 
 def table(name: str, title: str, rows: Sequence[Row], columns: Sequence[EnvColumn],
           notes: Sequence[str] = (), notes_of: Callable[[Any], Sequence[str]] | None = None):
-    """A sweep table module's ``cells(ctx)`` and ``render(ctx, resolved)``
-    (``cells, render = sweep.table(...)``); ``notes_of(resolved)``: notes that depend on
-    the grid's jobs, after ``notes``."""
+    """A sweep table module's ``cells``, ``measurements`` and ``render`` (the table
+    interface of leaderboard/common.py: ``cells, measurements, render = sweep.table(...)``);
+    ``notes_of(resolved)``: notes that depend on the grid's jobs, after ``notes``."""
     def table_cells(ctx: Context) -> list[Cell]:
         return cells(rows, columns)
 
-    def table_render(ctx: Context, resolved) -> R.TableOutput:
+    def table_render(ctx: Context, resolved, measurements_) -> R.TableOutput:
         return render(ctx, resolved, name=name, title=title, rows=rows, columns=columns,
                       notes=tuple(notes) + tuple(notes_of(resolved) if notes_of else ()))
-    return table_cells, table_render
+    return table_cells, no_measurements, table_render

@@ -136,9 +136,10 @@ def integrator_report(agent, frames, actions, *, integrator: str, horizon: int
     along the first rollout (``horizon + 1`` values, for Figure 3b)."""
     import numpy as np
     import torch
+    from agents.dreamer.world_model import model_image
     wm = agent.wm
     dev = next(wm.parameters()).device
-    img = torch.as_tensor(np.asarray(frames), device=dev).to(torch.float32) / 255.0 - 0.5
+    img = model_image(torch.as_tensor(np.asarray(frames), device=dev))
     act = torch.as_tensor(np.asarray(actions), dtype=torch.float32, device=dev)
     n = img.shape[0]
     # no_grad: a measurement, nothing backpropagates (the integrators switch grad mode

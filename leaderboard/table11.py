@@ -22,7 +22,7 @@ import time
 from typing import Any, Mapping
 
 from leaderboard import render as R
-from leaderboard.common import Context, paper_lookup
+from leaderboard.common import Context, no_cells, paper_lookup
 from leaderboard.grid import Measurement, agent_unavailable, run_in_fresh_process
 
 NAME = "table11"
@@ -120,7 +120,10 @@ def measure(config: Mapping[str, Any]) -> dict[str, Any]:
             "updates": config["updates"]}
 
 
-def measurements(ctx: Context) -> list[Measurement]:
+cells = no_cells     # measurements only: no evaluator job
+
+
+def measurements(ctx: Context, resolved) -> list[Measurement]:
     agents = [a for a in AGENTS if agent_unavailable(a) is None]
     if REFERENCE not in agents:
         agents = [REFERENCE]   # unavailable: the job is reported as such, never run
@@ -141,7 +144,7 @@ def _incomparable(d: Mapping[str, Any], ref: Mapping[str, Any]) -> str | None:
     return None
 
 
-def render(ctx: Context, measurements_: list[Measurement]) -> R.TableOutput:
+def render(ctx: Context, resolved, measurements_: list[Measurement]) -> R.TableOutput:
     m = measurements_[0]
     why = m.unavailable()
     row = None if why else ctx.mstore.get(m.key)

@@ -17,7 +17,7 @@ import numpy as np
 
 from leaderboard import render as R
 from leaderboard import stats as S
-from leaderboard.common import (PROTOCOL_AMBIGUITY, Context, camera_note,
+from leaderboard.common import (PROTOCOL_AMBIGUITY, Context, camera_note, no_measurements,
                                capped_normalised_note, cell_text, describe_cells, dmc_scale,
                                paper_lookup, read_all)
 from leaderboard.grid import Cell
@@ -129,7 +129,10 @@ def across_tasks(ctx: Context, results, envs, resolved=()) -> tuple[str, list[st
     return "\n".join(lines) + "\n", figs, summary
 
 
-def render(ctx: Context, resolved) -> R.TableOutput:
+measurements = no_measurements
+
+
+def render(ctx: Context, resolved, measurements_) -> R.TableOutput:
     envs = ood_envs(ctx.tasks)
     results = read_all(ctx, resolved)
     headers = ["env (from the catalog)"]

@@ -22,4 +22,4 @@ NOTES = ("Paper inconsistency, shown not hidden: Table 5's caption names Reacher
          "(Unseen View) while §6.3's text says the sensitivity analysis is on 'FetchPush New "
          "View'. The paper prints one set of numbers; we run the caption's env.",)
 
-cells, render = sweep.table(NAME, TITLE, ROWS, COLUMNS, NOTES)
+cells, measurements, render = sweep.table(NAME, TITLE, ROWS, COLUMNS, NOTES)

@@ -45,5 +45,5 @@ NOTES = ("Paper inconsistency, shown not hidden: §9.2's text announces the comp
          "without the Hamiltonian prior: they are not what the paper's Table 8 measures.",
          PROTOCOL_AMBIGUITY)
 
-cells, render = sweep.table(NAME, TITLE, ROWS, COLUMNS, NOTES,
+cells, measurements, render = sweep.table(NAME, TITLE, ROWS, COLUMNS, NOTES,
                             notes_of=lambda resolved: (camera_note(resolved),))

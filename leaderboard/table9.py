@@ -27,4 +27,4 @@ NOTES = ("Paper inconsistency, shown not hidden: §9.3's text reports the λ_s a
          "Walker-walk (967.43 / 996.50 / 921.66). Both are printed, each beside our run on "
          "the env it names.",)
 
-cells, render = sweep.table(NAME, TITLE, ROWS, COLUMNS, NOTES)
+cells, measurements, render = sweep.table(NAME, TITLE, ROWS, COLUMNS, NOTES)

@@ -159,7 +159,7 @@ def fixture(tmp_path_factory):
                                      "leapfrog": {"mse": 0.19, "sigma_h": 0.01 + 0.01 * s},
                                      "energy_curves": {"euler": curve, "leapfrog": curve}})
     from leaderboard import table11
-    (m11,) = table11.measurements(ctx)
+    (m11,) = table11.measurements(ctx, [])
     assert m11.config["agents"] == ["dreamerv3", "dreamsac"]
     ctx.mstore.mark_running(m11.key, m11.config)
     ctx.mstore.mark_done(m11.key, {"machine": "test", "updates": 3, "agents": {
@@ -436,7 +436,7 @@ def test_a_second_run_of_a_done_table_runs_no_job(fixture):
     assert backend.submitted == []
     calls = []
     mc = grid.run_measurements(
-        __import__("leaderboard.table11", fromlist=["x"]).measurements(ctx), ctx.mstore,
+        __import__("leaderboard.table11", fromlist=["x"]).measurements(ctx, []), ctx.mstore,
         executor=lambda f, c: calls.append(f) or {})
     assert mc["ran"] == 0 and mc["skipped"] == 1 and calls == []
     after = {tuple(r[c] for c in ("agent", "env", "seed", "config_hash")): r["completions"]
@@ -533,7 +533,7 @@ def test_table11_shows_missing_rather_than_dividing_unlike_measurements(tmp_path
     store = ResultsStore(str(tmp_path / "r.sqlite"))
     ctx = Context("smoke", [0], store, grid.MeasurementStore(store), str(tmp_path / "r.sqlite"),
                   str(tmp_path / "runs"), str(tmp_path / "figs"), REPS, (), None)
-    (m,) = table11.measurements(ctx)
+    (m,) = table11.measurements(ctx, [])
     assert m.config["device"] == "auto"       # the GPU of the measuring machine, if any
 
     def table(ref, other):
@@ -542,7 +542,7 @@ def test_table11_shows_missing_rather_than_dividing_unlike_measurements(tmp_path
             "dreamerv3": {"s_per_update": 1.0, "s_per_update_all": [1.0], "batch": [4, 16], **ref},
             "dreamsac": {"s_per_update": 1.5, "s_per_update_all": [1.5], "batch": [4, 16],
                          **other}}})
-        return table11.render(ctx, [m]).markdown
+        return table11.render(ctx, [], [m]).markdown
 
     row = lambda md: next(l for l in md.splitlines() if l.startswith("| DreamSAC"))  # noqa: E731
     ok = table({"peak_mib": 100.0, "memory_kind": "rss"}, {"peak_mib": 120.0, "memory_kind": "rss"})
@@ -616,3 +616,13 @@ def test_table11_alternates_agents_and_pools_their_rounds(monkeypatch):
     d = out["agents"]["dreamsac"]
     assert d["s_per_update_all"] == pytest.approx([0.1, 0.3, 0.2, 0.6])
     assert d["s_per_update"] == pytest.approx(0.25) and d["peak_mib"] == 20.0
+
+
+@pytest.mark.parametrize("name", __import__("leaderboard.__main__", fromlist=["x"]).TABLES)
+def test_every_table_module_has_the_one_table_interface(name):
+    import inspect
+    mod = __import__(f"leaderboard.{name}", fromlist=["x"])
+    arity = {"cells": 1, "measurements": 2, "render": 3}
+    for fn, n in arity.items():
+        params = inspect.signature(getattr(mod, fn)).parameters.values()
+        assert len([p for p in params if p.default is p.empty and p.kind != p.KEYWORD_ONLY]) == n, fn
