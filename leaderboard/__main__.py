@@ -25,7 +25,8 @@ SECTION_ORDER = ("cpu", "paper", "smoke")
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    from ood_suite.evaluator.cli import Parser
+    p = Parser(
         prog="python -m leaderboard",
         description="Regenerate the DreamSAC paper's tables from stored results, running "
                     "only the missing jobs (LEADERBOARD.md).")
@@ -175,74 +176,80 @@ def banner(budget: str, tasks, seeds, render_only=(), *, overrides=(), commit="u
     return "\n>\n".join(lines) + "\n"
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    from ood_suite.evaluator import set_process_env
-    set_process_env()
-    a = _parser().parse_args(argv)
+def _check(a: argparse.Namespace) -> tuple[list[str], tuple, list[int]]:
+    """The tables, overrides and seeds of the arguments; UsageError on bad input."""
+    from ood_suite.evaluator import budgets, protocols as P
+    from ood_suite.evaluator.cli import UsageError
+    from leaderboard import grid
     names = list(dict.fromkeys(t for n in a.tables
                                for t in (PAPER_TABLES if n == "all" else (n,))))
     bad = [n for n in names + a.render_only if n not in TABLES]
     if bad:
-        print(f"leaderboard: unknown table(s) {', '.join(bad)}; available: "
-              f"{', '.join(TABLES)}, all", file=sys.stderr)
-        return 2
-    from ood_suite.evaluator import budgets, protocols as P
-    from ood_suite.evaluator.checkpoint import FileLock
-    from ood_suite.evaluator.store import ResultsStore, StoreError
-    from leaderboard import grid, stats, render as R
-    from leaderboard.common import Context
+        raise UsageError(f"unknown table(s) {', '.join(bad)}; available: "
+                         f"{', '.join(TABLES)}, all")
     try:
         budgets.check_name(a.budget)
-    except budgets.BudgetError as e:
-        print(f"leaderboard: {e}", file=sys.stderr)
-        return 2
-    try:
         extra = P.parse_overrides(a.set)
-    except P.ConfigError as e:
-        print(f"leaderboard: {e}", file=sys.stderr)
-        return 2
-    results = a.results
-    runs_dir = a.runs_dir or os.path.dirname(os.path.abspath(results))
+    except (budgets.BudgetError, P.ConfigError) as e:
+        raise UsageError(str(e)) from None
     seeds = a.seeds if a.seeds is not None else grid.DEFAULT_SEEDS.get(a.budget, [0])
     if len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        print(f"leaderboard: --seeds must be distinct and >= 0 (a repeated seed would "
-              f"count one run twice); got {' '.join(map(str, seeds))}", file=sys.stderr)
-        return 2
+        raise UsageError(f"--seeds must be distinct and >= 0 (a repeated seed would count "
+                         f"one run twice); got {' '.join(map(str, seeds))}")
     if a.tasks:
         from ood_suite import catalog
         known = sorted({e.task for e in catalog.ENTRIES})
         bad = [t for t in a.tasks if t not in known]
         if bad or len(set(a.tasks)) != len(a.tasks):
-            print(f"leaderboard: --tasks: {'unknown ' + ', '.join(bad) if bad else 'repeated'}"
-                  f"; catalog tasks: {', '.join(known)}", file=sys.stderr)
-            return 2
-    from ood_suite.evaluator.cli import command_line
+            raise UsageError(f"--tasks: {'unknown ' + ', '.join(bad) if bad else 'repeated'}"
+                             f"; catalog tasks: {', '.join(known)}")
+    return names, tuple(extra), list(seeds)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Bad input (arguments, an unusable results file, a busy store) goes the way it goes
+    in ``ood-eval``: one line on stderr, exit code 2."""
+    from ood_suite.evaluator import set_process_env
+    from ood_suite.evaluator.cli import EXIT_USAGE, UsageError
+    from ood_suite.evaluator.store import StoreError
+    set_process_env()
     try:
-        store = ResultsStore(results, command=command_line(
-            "python -m leaderboard", argv if argv is not None else sys.argv[1:]))
-    except StoreError as e:
+        return _main(argv)
+    except (UsageError, StoreError) as e:
         print(f"leaderboard: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    from ood_suite.evaluator.checkpoint import FileLock
+    from ood_suite.evaluator.cli import EXIT_FAILED, EXIT_INTERRUPTED, UsageError, command_line
+    from ood_suite.evaluator.store import ResultsStore, StoreError
+    from leaderboard import grid, stats, render as R
+    from leaderboard.common import Context
+    a = _parser().parse_args(argv)
+    names, extra, seeds = _check(a)
+    results = a.results
+    runs_dir = a.runs_dir or os.path.dirname(os.path.abspath(results))
+    store = ResultsStore(results, command=command_line(
+        "python -m leaderboard", argv if argv is not None else sys.argv[1:]))
     lb = a.leaderboard or ("LEADERBOARD.md" if {"all", "gap"} & set(a.tables) else None)
     commit = git_stamp([a.out_dir] + ([lb] if lb else []))   # before any output is written
     lock = FileLock(os.path.abspath(results) + ".lock")
     locked = lock.acquire(timeout=0)
     if not a.no_run and not locked:
-        print(f"leaderboard: another ood-eval / leaderboard is writing {results}; wait for "
-              f"it or pass --no-run", file=sys.stderr)
         store.close()
-        return 2
+        raise UsageError(f"another ood-eval / leaderboard is writing {results}; wait for "
+                         f"it or pass --no-run")
     if not a.no_archive:   # the store's single writer: only under its lock
         if locked:
             try:
                 from ood_suite.evaluator import archive
                 archive.import_reported(store, a.archive,
                                         lambda m: print(f"leaderboard: {m}", file=sys.stderr))
-            except StoreError as e:
+            except StoreError:
                 lock.release()
                 store.close()
-                print(f"leaderboard: {e}", file=sys.stderr)
-                return 2
+                raise
         else:
             print(f"leaderboard: {results} is being written by another process: the "
                   f"archive {a.archive}/ is not imported, cells it holds may read missing",
@@ -281,7 +288,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"leaderboard: stopped by {c['stopped']}: the running jobs "
                       f"checkpointed; no further table runs; give the same command again "
                       f"to resume", file=sys.stderr)
-                return 130
+                return EXIT_INTERRUPTED
     finally:
         if locked:
             lock.release()
@@ -291,7 +298,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         write_leaderboard(lb, outs, a, seeds, log, time.time() - t0, argv, extra=extra,
                           commit=commit, versions=versions)
         print(f"leaderboard: wrote {lb}", file=sys.stderr)
-    return 1 if failed else 0
+    return EXIT_FAILED if failed else 0
 
 
 def write_leaderboard(path: str, outs, a, seeds, log, wall_s: float, argv, *, extra=(),

@@ -577,6 +577,16 @@ def test_repeated_seeds_and_unknown_tasks_exit_2(tmp_path, capsys, argv, message
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("argv", [["--bogus"], ["--seeds", "x"], []])
+def test_a_bad_flag_exits_2_with_one_line_as_in_ood_eval(tmp_path, capsys, argv):
+    from leaderboard.__main__ import main
+    base = ["table2", "--budget", "smoke"] if argv else []   # []: required arguments missing
+    rc = main([*base, "--no-run", "--results", str(tmp_path / "r.sqlite"), *argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("leaderboard: ") and err.count("\n") == 1, err
+    assert "(see python -m leaderboard --help)" in err
+
+
 def test_an_unknown_budget_exits_2_with_the_evaluators_message(tmp_path, capsys):
     from ood_suite.evaluator import budgets
     from leaderboard.__main__ import main

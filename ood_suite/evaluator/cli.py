@@ -35,7 +35,8 @@ class UsageError(Exception):
     """Bad input: printed as one line, exit code 2."""
 
 
-class _Parser(argparse.ArgumentParser):
+class Parser(argparse.ArgumentParser):
+    """argparse whose errors are UsageError (one line, exit code 2; the leaderboard too)."""
     def error(self, message: str) -> None:  # one line, exit code 2
         raise UsageError(f"{message} (see {self.prog} --help)")
 
@@ -49,10 +50,10 @@ def _exit_codes() -> str:
 
 def _parser() -> argparse.ArgumentParser:
     fmt = argparse.RawDescriptionHelpFormatter   # keeps the exit codes' lines
-    p = _Parser(prog="ood-eval", description="Run agents through the OOD suite's protocols "
+    p = Parser(prog="ood-eval", description="Run agents through the OOD suite's protocols "
                 "and store every result (BENCHMARK.md, 'Protocols').", epilog=_exit_codes(),
                 formatter_class=fmt)
-    sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
+    sub = p.add_subparsers(dest="cmd", parser_class=Parser)
 
     r = sub.add_parser("run", help="run a grid of jobs (the default subcommand)",
                        epilog=_exit_codes(), formatter_class=fmt)
