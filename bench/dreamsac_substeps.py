@@ -32,6 +32,7 @@ def main(argv=None) -> int:
     import ood_suite  # noqa: F401
     from ood_suite.evaluator import EVALUATE, protocols as P
     from ood_suite.evaluator.checkpoint import Checkpoints
+    from agents.dreamer.world_model import model_image
     from ood_suite.evaluator.registry import load
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -57,7 +58,7 @@ def main(argv=None) -> int:
     act = torch.zeros(1, env.action_space.shape[0])
     tensors = lambda s: {k: v for k, v in s.items() if isinstance(v, torch.Tensor)}  # noqa: E731
     with torch.no_grad():
-        img = torch.as_tensor(obs[None]).float() / 255.0 - 0.5
+        img = model_image(torch.as_tensor(obs[None]))
         start = tensors(dyn.obs_step(dyn.initial(1), act, wm.embed(img),
                                      torch.ones(1, dtype=torch.bool), sample=False))
         out = {"checkpoint": os.path.relpath(found[0], os.path.dirname(HERE)),

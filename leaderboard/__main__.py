@@ -79,7 +79,7 @@ def run_table(name: str, ctx, *, run: bool, backend_factory=None, executor=None,
               "measured": 0, "measurement_failed": 0, "unavailable_cells": 0,
               "code_versions": {}}
     versions = counts["code_versions"]     # agent (or measurement kind) -> code version
-    resolved = grid.resolve_cells(mod.cells(ctx), ctx.budget, ctx.seeds, ctx.extra)
+    resolved = grid.resolve_cells(mod.cells(ctx), ctx.budget, ctx.seeds, ctx.overrides)
     if resolved:
         counts["unavailable_cells"] = sum(1 for r in resolved if r.reason)
         versions.update((j.spec.agent, j.code_version) for j in grid.all_jobs(resolved))
@@ -189,7 +189,7 @@ def _check(a: argparse.Namespace) -> tuple[list[str], tuple, list[int]]:
                          f"{', '.join(TABLES)}, all")
     try:
         budgets.check_name(a.budget)
-        extra = P.parse_overrides(a.set)
+        overrides = P.parse_overrides(a.set)
     except (budgets.BudgetError, P.ConfigError) as e:
         raise UsageError(str(e)) from None
     seeds = a.seeds if a.seeds is not None else grid.DEFAULT_SEEDS.get(a.budget, [0])
@@ -203,7 +203,7 @@ def _check(a: argparse.Namespace) -> tuple[list[str], tuple, list[int]]:
         if bad or len(set(a.tasks)) != len(a.tasks):
             raise UsageError(f"--tasks: {'unknown ' + ', '.join(bad) if bad else 'repeated'}"
                              f"; catalog tasks: {', '.join(known)}")
-    return names, tuple(extra), list(seeds)
+    return names, tuple(overrides), list(seeds)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -227,7 +227,7 @@ def _main(argv: Sequence[str] | None) -> int:
     from leaderboard import grid, stats, render as R
     from leaderboard.common import Context
     a = _parser().parse_args(argv)
-    names, extra, seeds = _check(a)
+    names, overrides, seeds = _check(a)
     results = a.results
     runs_dir = a.runs_dir or os.path.dirname(os.path.abspath(results))
     store = ResultsStore(results, command=command_line(
@@ -256,7 +256,7 @@ def _main(argv: Sequence[str] | None) -> int:
                   file=sys.stderr)
     mstore = grid.MeasurementStore(store)
     ctx = Context(a.budget, list(seeds), store, mstore, results, runs_dir, a.out_dir,
-                  a.reps or stats.DEFAULT_REPS, tuple(extra), a.tasks)
+                  a.reps or stats.DEFAULT_REPS, overrides, a.tasks)
     ctx.backend_kw = {"backend_name": a.backend, "workers": a.workers,
                       "ray_address": a.ray_address}
     t0 = time.time()
@@ -272,7 +272,7 @@ def _main(argv: Sequence[str] | None) -> int:
             os.makedirs(a.out_dir, exist_ok=True)
             with open(md_path, "w") as f:
                 f.write(banner(a.budget, a.tasks if n == "table2" else None, seeds,
-                               [n] if n in a.render_only else (), overrides=extra,
+                               [n] if n in a.render_only else (), overrides=overrides,
                                commit=commit, versions=c["code_versions"]) + "\n"
                         + with_figures(out, md_path))
             line = (f"{n}: {c['jobs']} jobs ({c['ran']} run now, {c['skipped']} already done, "
@@ -295,20 +295,20 @@ def _main(argv: Sequence[str] | None) -> int:
         mstore.close()
         store.close()
     if lb:
-        write_leaderboard(lb, outs, a, seeds, log, time.time() - t0, argv, extra=extra,
+        write_leaderboard(lb, outs, a, seeds, log, time.time() - t0, argv, overrides=overrides,
                           commit=commit, versions=versions)
         print(f"leaderboard: wrote {lb}", file=sys.stderr)
     return EXIT_FAILED if failed else 0
 
 
-def write_leaderboard(path: str, outs, a, seeds, log, wall_s: float, argv, *, extra=(),
+def write_leaderboard(path: str, outs, a, seeds, log, wall_s: float, argv, *, overrides=(),
                       commit: str = "unknown", versions=None) -> None:
     """Write this budget's section of ``path``, keeping the other budgets' sections."""
     cmd = "python -m leaderboard " + " ".join(argv if argv is not None else sys.argv[1:])
     what = ("trained agents" if a.budget == "cpu" else
             "pipeline check, untrained agents" if a.budget == "smoke" else "the paper's budget")
     parts = [f"## Budget `{a.budget}` — {what}", "",
-             banner(a.budget, a.tasks, seeds, a.render_only, overrides=extra,
+             banner(a.budget, a.tasks, seeds, a.render_only, overrides=overrides,
                     commit=commit, versions=versions),
              "### How to regenerate", "",
              "This section (exactly as committed; it imports the committed results of "

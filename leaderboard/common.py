@@ -40,7 +40,7 @@ class Context:
     runs_dir: str = "runs"
     out_dir: str = os.path.join("docs", "leaderboard")
     reps: int = S.DEFAULT_REPS
-    extra: tuple = ()                # --set overrides for every job
+    overrides: tuple = ()            # --set overrides for every job
     tasks: list[str] | None = None   # Table 2: restrict rows to these catalog tasks
     notes: list[str] = field(default_factory=list)
 
@@ -106,10 +106,10 @@ def short_env(env_id: str) -> str:
     return env_id.removeprefix("OOD/").removesuffix("-v0")
 
 
-def describe_cells(resolved: Sequence[ResolvedCell], extra: Sequence[tuple[str, Any]] = (),
+def describe_cells(resolved: Sequence[ResolvedCell], overrides: Sequence[tuple[str, Any]] = (),
                    envs: bool = False) -> list[str]:
     """One line per distinct (agent, protocol, overrides) of the grid, for the header;
-    ``extra``: the --set overrides (every job); ``envs``: name the envs each runs on (when
+    ``overrides``: the --set ones (every job); ``envs``: name the envs each runs on (when
     the table's envs are its columns, not its rows)."""
     on: dict[tuple, list[str]] = {}
     for rc in resolved:
@@ -118,8 +118,8 @@ def describe_cells(resolved: Sequence[ResolvedCell], extra: Sequence[tuple[str, 
         if c.env not in on.setdefault(key, []):
             on[key].append(c.env)
     lines = []
-    for (agent, proto, overrides), env_ids in on.items():
-        ov = ", ".join(f"{k}={v}" for k, v in (*extra, *overrides)) or "defaults"
+    for (agent, proto, own), env_ids in on.items():
+        ov = ", ".join(f"{k}={v}" for k, v in (*overrides, *own)) or "defaults"
         lines.append(f"`{agent}` ({proto or 'its default protocol'}; {ov})"
                      + (f" on {', '.join(map(short_env, env_ids))}" if envs else ""))
     return lines

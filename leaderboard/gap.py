@@ -148,12 +148,12 @@ def render(ctx: Context, resolved, measurements_) -> R.TableOutput:
                                        if r is not None], reps=ctx.reps)
                 row.append(R.fmt_est(est, 2, missing_reason="needs both scores"))
             kept.append(row)
-    extra = [f"Cells: DMC return ({dmc_scale(resolved)}), Fetch success rate (0–1). Tasks: "
+    notes = [f"Cells: DMC return ({dmc_scale(resolved)}), Fetch success rate (0–1). Tasks: "
              f"{', '.join(tasks_of(ctx))}. Random and the oracle run the first seed only "
              f"(the oracle trains one model per target). Agents: "
-             + "; ".join(describe_cells(resolved, ctx.extra)) + ".",
+             + "; ".join(describe_cells(resolved, ctx.overrides)) + ".",
              protocol_ambiguity(with_paper=False), camera_note(resolved)]
-    md = (R.header(TITLE, ctx.budget, ctx.seeds, extra, ctx.extra, paper=False) + "\n"
+    md = (R.header(TITLE, ctx.budget, ctx.seeds, notes, ctx.overrides, paper=False) + "\n"
           + "#### Score\n\n" + R.markdown_table(headers, absolute)
           + "\n\n#### Retention: score on the shifted env / score on the task's Train env "
             "(per training seed, same agent and protocol; 1 = no gap)\n\n" + R.markdown_table(headers, kept) + "\n\n")

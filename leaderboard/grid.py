@@ -82,8 +82,8 @@ def agent_unavailable(name: str) -> str | None:
 
 
 def resolve_cells(cells: Iterable[Cell], budget: str, seeds: Sequence[int],
-                  extra: Sequence[tuple[str, Any]] = ()) -> list[ResolvedCell]:
-    """Expand each cell over ``seeds`` into evaluator jobs (``extra``: --set for all)."""
+                  overrides: Sequence[tuple[str, Any]] = ()) -> list[ResolvedCell]:
+    """Expand each cell over ``seeds`` into evaluator jobs (``overrides``: --set, for all)."""
     out = []
     for cell in cells:
         why = agent_unavailable(cell.agent)
@@ -94,7 +94,7 @@ def resolve_cells(cells: Iterable[Cell], budget: str, seeds: Sequence[int],
         proto = cell.protocol or getattr(cls, "default_protocol", "zeroshot-a")
         try:
             jobs = [P.resolve(P.JobSpec(cell.agent, cell.env, proto, budget, int(s),
-                                        tuple(extra) + tuple(cell.overrides)), cls)
+                                        tuple(overrides) + tuple(cell.overrides)), cls)
                     for s in (seeds if cell.seeds is None else cell.seeds)]
         except P.ConfigError as e:
             out.append(ResolvedCell(cell, reason=f"cannot configure {cell.agent}: {e}",

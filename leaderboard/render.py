@@ -85,7 +85,7 @@ def fmt_overrides(overrides: Sequence[tuple[str, Any]]) -> str:
                     for k, v in overrides)
 
 
-def header(title: str, budget: str, seeds: Sequence[int], extra: Sequence[str] = (),
+def header(title: str, budget: str, seeds: Sequence[int], notes: Sequence[str] = (),
            overrides: Sequence[tuple[str, Any]] = (), ours: str | None = None,
            paper: bool = True) -> str:
     """``overrides``: the ``--set`` ones (every job); ``ours``: what our numbers are, when
@@ -102,7 +102,7 @@ def header(title: str, budget: str, seeds: Sequence[int], extra: Sequence[str] =
     if paper:
         head += ("Paper columns: the values the DreamSAC supplementary prints "
                  "(leaderboard/paper_values.json), never ours.")
-    return "\n".join([f"### {title}", "", head, *extra]) + "\n"
+    return "\n".join([f"### {title}", "", head, *notes]) + "\n"
 
 
 @dataclass

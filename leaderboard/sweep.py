@@ -64,10 +64,10 @@ def render(ctx: Context, resolved, *, name: str, title: str, rows: Sequence[Row]
             for head, vals in fig_paper.items():
                 vals.append(entry["value"] if entry and head == c.paper_header else None)
         body.append(line)
-    extra = [f"Cells: mean return of the evaluation episodes (DMC scale {dmc_scale(resolved)})."
-             f" Grid: " + "; ".join(describe_cells(resolved, ctx.extra, envs=True)) + "."
+    lines = [f"Cells: mean return of the evaluation episodes (DMC scale {dmc_scale(resolved)})."
+             f" Grid: " + "; ".join(describe_cells(resolved, ctx.overrides, envs=True)) + "."
              ] + list(notes)
-    md = (R.header(title, ctx.budget, ctx.seeds, extra, ctx.extra) + "\n"
+    md = (R.header(title, ctx.budget, ctx.seeds, lines, ctx.overrides) + "\n"
           + R.markdown_table(headers, body))
     fig = R.bar_figure(ctx.fig(f"{name}.png"), f"{title} (budget {ctx.budget})",
                        [s.replace("\n", " · ") for s in fig_labels], fig_ours, fig_paper,

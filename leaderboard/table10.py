@@ -201,14 +201,14 @@ def render(ctx: Context, resolved, measurements_: list[Measurement]) -> R.TableO
             ours.append(est)
             paper.append(e["value"] if e else None)
         body.append(line)
-    extra = [f"Measurement jobs: one pre-trained `{AGENT}` model per seed "
+    notes = [f"Measurement jobs: one pre-trained `{AGENT}` model per seed "
              f"(`{ENV}`, zeroshot-a stopped after the reward-free pretraining: "
              f"adapt_steps=0), {EPISODES.get(ctx.budget, 2)} rollouts of H = "
              f"{HORIZON} steps per measurement; interval over models. Units: the MSE is "
              f"per pixel on the model's image scale (obs/255 − 0.5); σ_H is in the units of "
              f"the learned H_φ, which has no fixed scale — compare the two integrators "
              f"within a row, not our numbers with the paper's."]
-    md = (R.header(TITLE, ctx.budget, ctx.seeds, extra, ctx.extra) + "\n"
+    md = (R.header(TITLE, ctx.budget, ctx.seeds, notes, ctx.overrides) + "\n"
           + R.markdown_table(headers, body))
     figs = [R.bar_figure(ctx.fig(f"{NAME}.png"), f"{TITLE} (budget {ctx.budget})", labels,
                          ours, paper, ylabel="value (lower is better)",

@@ -183,18 +183,18 @@ def render(ctx: Context, resolved, measurements_: list[Measurement]) -> R.TableO
         body.append([lab, t_txt, R.fmt_paper(pt, 2, "×"), m_txt,
                      R.fmt_paper(pm, 2, "×"), abs_txt])
     machine = (res or {}).get("machine", "—")
-    extra = [f"One measurement job (not seeds): every agent measured in the same run on "
+    notes = [f"One measurement job (not seeds): every agent measured in the same run on "
              f"{machine}, batch = the budget's; the paper used one NVIDIA A100 and its paper "
              f"budget, so only the ratios are comparable, and loosely. Memory here is CPU "
              f"RSS unless the agents ran on a GPU (see 'ours, absolute')."]
-    if ctx.extra:
-        extra.append(f"The --set overrides ({R.fmt_overrides(ctx.extra)}) do not reach this "
-                     f"measurement: each agent runs its own default_config(budget).")
+    if ctx.overrides:
+        notes.append(f"The --set overrides ({R.fmt_overrides(ctx.overrides)}) do not reach "
+                     f"this measurement: each agent runs its own default_config(budget).")
     what = ("one side-by-side measurement, not a mean over seeds — one run (seed "
             f"{m.seed}) measures every agent in fresh processes, alternating between agents "
             f"({ROUNDS} rounds); a ratio is the agent's median time per update (its largest "
             "peak memory) over DreamerV3's in that same run, with no interval.")
-    md = (R.header(TITLE, ctx.budget, [m.seed], extra, ours=what) + "\n"
+    md = (R.header(TITLE, ctx.budget, [m.seed], notes, ours=what) + "\n"
           + R.markdown_table(headers, body))
     labels, ours, paper = [], [], []
     from leaderboard.stats import Estimate

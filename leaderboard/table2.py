@@ -150,10 +150,10 @@ def render(ctx: Context, resolved, measurements_) -> R.TableOutput:
     scope = (f"Rows restricted to the task(s) {', '.join(ctx.tasks)} of the catalog "
              f"({len(envs)} of {len(ood_envs())} OOD envs)." if ctx.tasks else
              f"All {len(envs)} OOD envs of the catalog.")
-    extra = [f"Cells: DMC return ({dmc_scale(resolved)}), Fetch success rate (0–1). {scope} "
-             f"Agents: " + "; ".join(describe_cells(resolved, ctx.extra)) + ".",
+    notes = [f"Cells: DMC return ({dmc_scale(resolved)}), Fetch success rate (0–1). {scope} "
+             f"Agents: " + "; ".join(describe_cells(resolved, ctx.overrides)) + ".",
              PROTOCOL_AMBIGUITY, camera_note(resolved)]
-    md = (R.header(TITLE, ctx.budget, ctx.seeds, extra, ctx.extra) + "\n"
+    md = (R.header(TITLE, ctx.budget, ctx.seeds, notes, ctx.overrides) + "\n"
           + R.markdown_table(headers, rows))
     agg, figs, summary = across_tasks(ctx, results, envs, resolved)
     md += "\n\n" + agg

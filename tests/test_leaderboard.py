@@ -369,7 +369,7 @@ def test_set_overrides_appear_in_the_headers_and_the_banner(fixture, tmp_path):
     from leaderboard.__main__ import banner
     from leaderboard.common import dmc_caps
     ctx, resolved = fixture
-    ctx2 = dataclasses.replace(ctx, extra=(("pretrain_steps", 0),), out_dir=str(tmp_path))
+    ctx2 = dataclasses.replace(ctx, overrides=(("pretrain_steps", 0),), out_dir=str(tmp_path))
     for name in ("table2", "table9", "table10"):
         md = run_table(name, ctx2, run=False)[0].markdown
         assert "**Budget `smoke` with `--set pretrain_steps=0` for every job, seeds 0, 1" in md
@@ -377,12 +377,12 @@ def test_set_overrides_appear_in_the_headers_and_the_banner(fixture, tmp_path):
     assert "`dreamsac` (zeroshot-a; pretrain_steps=0, lambda_s=0.0) on" in t9
     t11 = run_table("table11", ctx2, run=False)[0].markdown
     assert "(`--set pretrain_steps=0`) do not reach this measurement" in t11
-    b = banner("smoke", None, SEEDS, overrides=ctx2.extra)
+    b = banner("smoke", None, SEEDS, overrides=ctx2.overrides)
     assert "**Overrides:** `--set pretrain_steps=0` for every job" in b
     assert "**Not run in this invocation:** table9" in banner("smoke", None, SEEDS, ["table9"])
     # the episode cap comes from the config: without one, DMC's own 0-1000
     assert dmc_caps(resolved["table9"]) == [(200, 100, 2)]
-    ctx3 = dataclasses.replace(ctx2, extra=(("episode_steps", None),))
+    ctx3 = dataclasses.replace(ctx2, overrides=(("episode_steps", None),))
     t9 = run_table("table9", ctx3, run=False)[0].markdown
     assert "DMC scale 0–1000)" in t9 and "`--set episode_steps=null`" in t9
 

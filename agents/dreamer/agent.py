@@ -50,7 +50,7 @@ from .config import BUDGETS, resolve_config
 from .rssm import detach_state, flatten_state
 from .runtime import autocast, resolve_device
 from .streams import Imagined, ReplayContext, RewardStream
-from .world_model import WorldModel, preprocess
+from .world_model import WorldModel, model_image, preprocess
 
 __all__ = ["DreamerAgent", "host_metrics", "DreamerV3", "DreamerV3RND", "DreamerV3ICM", "DreamerV3P2E",
            "Oracle", "STREAMS", "register_stream"]
@@ -246,7 +246,7 @@ class DreamerAgent(Agent):
         b = pixels.shape[0]
         if state is None:
             state = self.initial_state(b)
-        image = torch.as_tensor(pixels, device=self.device).to(torch.float32) / 255.0 - 0.5
+        image = model_image(torch.as_tensor(pixels, device=self.device))
         first = torch.as_tensor(np.asarray(is_first, dtype=bool).reshape(b), device=self.device)
         embed = self.wm.embed(image)
         explore = mode == "explore"
@@ -343,13 +343,9 @@ class DreamerAgent(Agent):
                                     self.actor_regularizer)
 
     def actor_regularizer(self, traj: Imagined) -> torch.Tensor | None:
-        """Extra actor loss on the imagined trajectory (None: none). DreamSAC's action
-        smoothness λ_s‖a_t - a_{t-1}‖² would go here."""
+        """Extra actor loss on the imagined trajectory (None: none); DreamSAC overrides it
+        with its action smoothness λ_s‖a_t - a_{t-1}‖²."""
         return None
-
-    def intrinsic_reward_name(self) -> str | None:
-        names = [s.name for s in self.streams]
-        return "+".join(names) if names else None
 
     # -- checkpoints -------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

@@ -49,6 +49,7 @@ from ood_suite.evaluator.replay import sha256_file
 from .behavior import Actor
 from .nets import ConvEncoder
 from .rssm import RSSM, State
+from .world_model import model_image
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "SIZE_KEYS", "WeightsError", "PolicyNet",
            "export_policy", "load_policy", "read_checkpoint", "policy_nbytes"]
@@ -106,7 +107,7 @@ class PolicyNet(nn.Module):
     def act(self, pixels: torch.Tensor, is_first: torch.Tensor, state: Mapping[str, Any]
             ) -> tuple[torch.Tensor, dict[str, Any]]:
         """uint8 pixels ``[B, H, W, C]``, bool ``is_first [B]`` → actions ``[B, A]``, state."""
-        image = pixels.to(torch.float32) / 255.0 - 0.5
+        image = model_image(pixels)
         lead = image.shape[:-3]
         embed = self.encoder(image.reshape(-1, *image.shape[-3:])).reshape(*lead, -1)
         latent: State = self.dynamics.obs_step(state["latent"], state["action"], embed,

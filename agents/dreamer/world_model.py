@@ -33,6 +33,12 @@ from .rssm import RSSM, State, detach_state
 __all__ = ["WorldModel", "preprocess"]
 
 
+def model_image(pixels: torch.Tensor) -> torch.Tensor:
+    """uint8 pixels → the model's image scale, float32 obs/255 - 0.5 (the encoder's input
+    and the decoder's target; every reader of pixels goes through here)."""
+    return pixels.to(torch.float32) / 255.0 - 0.5
+
+
 def preprocess(batch: Mapping[str, Any], device: torch.device | str = "cpu"
                ) -> dict[str, torch.Tensor]:
     """Replay batch (numpy, see the agent contract) → torch tensors the model reads.
@@ -47,7 +53,7 @@ def preprocess(batch: Mapping[str, Any], device: torch.device | str = "cpu"
         obs = obs.get("pixels", obs.get("image"))
     obs = torch.as_tensor(np.asarray(obs), device=device)
     out: dict[str, torch.Tensor] = {}
-    out["image"] = obs.to(torch.float32) / 255.0 - 0.5
+    out["image"] = model_image(obs)
     action = torch.as_tensor(np.asarray(batch["action"]), dtype=torch.float32, device=device)
     out["action"] = action
     first = np.asarray(batch["is_first"], dtype=bool)

@@ -162,10 +162,6 @@ class Agent(abc.ABC):
         """One update on a replayed batch; returns scalar metrics."""
         return {}
 
-    def intrinsic_reward_name(self) -> str | None:
-        """Name of the exploration bonus used in reward-free phases (for logs)."""
-        return None
-
     def save(self, path: str) -> None:
         """Write everything needed to resume (weights, optimiser, normalisers, RNGs).
 
