@@ -40,8 +40,11 @@ def test_defaults_change_only_with_a_version_bump(agent):
         f"{agent} is version {now['version']}, pinned {pinned['version']}: re-pin with "
         f"`python tests/test_agent_defaults.py`")
     for budget, cfg in pinned["defaults"].items():
+        # a budget's own fields are not the agent's: every job key holds them, so a budget
+        # that changes makes new keys by itself (BENCHMARK.md, "Budgets")
         changed = {k: (v, now["defaults"][budget].get(k, "<removed>"))
-                   for k, v in cfg.items() if now["defaults"][budget].get(k, "<removed>") != v}
+                   for k, v in cfg.items() if k not in budgets.FIELDS
+                   and now["defaults"][budget].get(k, "<removed>") != v}
         assert not changed, (f"{agent} ({budget}): defaults changed without a version bump "
                              f"(old, new): {changed} — bump {agent}'s version, then re-pin")
 

@@ -4,7 +4,8 @@ DreamerV3 here is the 2023 version (Hafner et al., arXiv:2301.04104 v1): β_dyn 
 β_rep 0.1, free bits 1.0, unimix 1 %, 255 two-hot bins, horizon 15, γ 0.997, λ 0.95,
 actor entropy 3e-4, slow critic 0.02, return scale from the 5th–95th percentiles.
 Learning rates and gradient clipping follow the DreamSAC paper's Table 7 (world model
-1e-4, actor–critic 3e-5, clip 100); Adam eps follow DreamerV3 (1e-8 model, 1e-5
+1e-4, actor–critic 3e-5, clip 100; the ``cpu`` budget's rates are higher, see
+ood_suite/evaluator/budgets.py); Adam eps follow DreamerV3 (1e-8 model, 1e-5
 actor–critic). Table 7 names AdamW without a decay value: with weight decay 0, AdamW is
 Adam, which is what we run.
 

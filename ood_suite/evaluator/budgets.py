@@ -60,21 +60,23 @@ RUNTIME_FIELDS = tuple(k for k, f in FIELDS.items() if f.kind == "runtime")
 # - smoke: CI, a whole pretrain -> adapt -> evaluate job in about a minute on 2 cores with
 #   64x64 pixels (rendering is ~22 ms a step); episodes capped at 100 steps.
 # - cpu: one job in at most 2 h on one core with one torch thread (measured: BENCHMARK.md,
-#   "Budgets"): 3e4 env steps of interaction, the oracle's equal to pretraining +
-#   adaptation; batch and train ratio of the agents' `small` preset (16 x 32, 32).
-#   DreamerV3 from pixels on WalkerWalk is clearly above random after 3e4 steps.
+#   "Budgets"): 2e4 env steps of interaction, 1e4 reward-free + 1e4 adaptation, the
+#   oracle's equal to both; batch and train ratio of the agents' `small` preset (16 x 32,
+#   32). Its ~1e3 updates are a few hundredth of the paper's, so it takes DreamerV2's DMC
+#   learning rates (world model 3e-4, actor-critic 8e-5): at Table 7's, the same job
+#   learned too little (measured side by side, BENCHMARK.md).
 # - paper: supplementary Table 7: 2e6 pretraining + 5e5 adaptation steps, batch 50,
 #   sequence 64, lr 1e-4 (world model) / 3e-5 (actor-critic), clip 100; 1e-5 dynamics
 #   fine-tuning in mode B (Algorithm 1). Not in Table 7 and chosen here: train ratio 512,
 #   replay 1e6 and prefill 2500 (DreamerV3 defaults), 10 evaluation episodes, the
 #   oracle's 2.5e6 steps (the same interaction as pretraining + adaptation).
-# The learning rates and the clip are Table 7's in every budget.
+# The clip is Table 7's in every budget, the learning rates in all but cpu.
 _NAMES = ("smoke", "cpu", "paper")
 _TABLE: dict[str, tuple[Any, ...]] = {
     #                        smoke    cpu      paper
     "pretrain_steps":       (1000,    10_000,  2_000_000),
-    "adapt_steps":          (500,     20_000,  500_000),
-    "scratch_steps":        (1500,    30_000,  2_500_000),
+    "adapt_steps":          (500,     10_000,  500_000),
+    "scratch_steps":        (1500,    20_000,  2_500_000),
     "eval_episodes":        (2,       10,      10),
     "episode_steps":        (100,     None,    None),
     "num_envs":             (1,       2,       4),
@@ -83,8 +85,8 @@ _TABLE: dict[str, tuple[Any, ...]] = {
     "train_ratio":          (8.0,     32.0,    512.0),
     "prefill":              (200,     2500,    2500),
     "replay_capacity":      (5000,    50_000,  1_000_000),
-    "lr_world_model":       (1e-4,    1e-4,    1e-4),
-    "lr_actor_critic":      (3e-5,    3e-5,    3e-5),
+    "lr_world_model":       (1e-4,    3e-4,    1e-4),
+    "lr_actor_critic":      (3e-5,    8e-5,    3e-5),
     "lr_dynamics_finetune": (1e-5,    1e-5,    1e-5),
     "grad_clip":            (100.0,   100.0,   100.0),
     "checkpoint_every":     (500,     5_000,   50_000),
