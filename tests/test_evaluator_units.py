@@ -237,6 +237,24 @@ def test_interrupted_job_resumes_to_the_same_result(tmp_path, reference, stops):
     assert len(keys) == len(set(keys))
 
 
+def test_stage_state_keeps_the_checkpointed_json_of_a_stage():
+    """runner.json's ``stage_state`` is the same object, key for key, as before it was a
+    dataclass: a checkpoint written by either resumes with the other."""
+    from ood_suite.evaluator.learning import StageState
+    st = StageState.fresh(2, {"bit_generator": "PCG64"}, checkpoint_every=10, log_every=5)
+    d = st.to_dict()
+    assert list(d) == ["env_steps", "updates", "ep_count", "returns", "lengths", "rng",
+                       "next_ckpt", "next_log", "wall_s", "accum", "accum_n", "accum_all",
+                       "accum_all_n", "resumed_at"]
+    assert (d["ep_count"], d["next_ckpt"], d["next_log"]) == ([0, 0], 10, 5)
+    st.add_train_outputs({"loss": 2, "note": "text"})
+    assert (st.accum, st.accum_n, st.accum_all, st.accum_all_n) == ({"loss": 2.0}, 1,
+                                                                     {"loss": 2.0}, 1)
+    assert StageState.from_dict(json.loads(json.dumps(st.to_dict()))) == st
+    old = {k: v for k, v in d.items() if k != "resumed_at"}     # from before resumed_at
+    assert StageState.from_dict(old).resumed_at == []
+
+
 @pytest.mark.parametrize("victim", ["agent", "runner.json", "replay chunk"])
 def test_truncated_checkpoint_restarts_from_the_last_good_one(tmp_path, reference, victim):
     job, res = reference

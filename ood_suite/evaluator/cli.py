@@ -183,7 +183,7 @@ def check_env_kwargs(jobs: list) -> None:
     (a bad kwarg would otherwise fail every job inside gym.make)."""
     import json
     import gymnasium as gym
-    from ood_suite.evaluator.runner import env_kwargs_for
+    from ood_suite.evaluator.vector_envs import env_kwargs_for
     seen = set()
     for job in jobs:
         for env_id in dict.fromkeys(s.env_id for s in job.stages):
