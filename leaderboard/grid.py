@@ -7,7 +7,7 @@ Two kinds of work feed the tables:
   :class:`ood_suite.evaluator.protocols.Job` s, keyed exactly as ``ood-eval`` keys them
   (agent, env, protocol, budget, seed, code version, config hash — overrides such as
   ``tau=0.2`` change the config hash, so each value is its own job). They run through
-  the evaluator's own driver (:func:`ood_suite.evaluator.backends.run_grid`, local
+  the evaluator's own driver (:func:`ood_suite.evaluator.driver.run_grid`, local
   process pool or Ray), which skips every job whose row is ``done``.
 - **Measurement jobs** (Tables 10, 11): not a return but a measurement (prediction MSE,
   step time, peak memory). A :class:`Measurement` names a function ``module:function``
@@ -142,14 +142,14 @@ def run_missing(resolved: Sequence[ResolvedCell], store: ResultsStore, backend=N
     ``backend`` may be injected (tests); otherwise one is made from ``backend_name``.
     Nothing is started (not even Ray) when every job is done.
     """
-    from ood_suite.evaluator import backends
+    from ood_suite.evaluator import driver
     jobs = all_jobs(resolved)
     todo = missing_jobs(resolved, store)
     if not todo:
         return {"jobs": len(jobs), "ran": 0, "skipped": len(jobs), "failed": 0}
     if backend is None:
         backend = make_backend(backend_name, workers, ray_address, runs_dir)
-    out = backends.run_grid(jobs, store, backend, progress=progress, runs_dir=runs_dir)
+    out = driver.run_grid(jobs, store, backend, progress=progress, runs_dir=runs_dir)
     return {"jobs": len(jobs), "ran": len(out["done"]) + len(out["failed"]),
             "skipped": len(out["skipped"]), "failed": len(out["failed"]),
             "stopped": out.get("stop_reason")}

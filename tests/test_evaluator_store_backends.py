@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from ood_suite.evaluator import backends, cli
+from ood_suite.evaluator import backends, cli, driver
 from ood_suite.evaluator.protocols import JobSpec, resolve
 from ood_suite.evaluator.store import ResultsStore, aggregate
 from test_evaluator_helpers import ENV_A, ENV_B, tiny
@@ -145,6 +145,14 @@ def _ray_backend(crash, node_cpus=4, runs_dir="runs"):
     b.ray, b.opts, b.capacity, b.node_cpus = FakeRay(crash), {"runs_dir": runs_dir}, 2, node_cpus
     b.remote, b.progress, b.refs, b.started = FakeRemote(b.ray), EmptyQueue(), {}, False
     return b
+
+
+def test_every_backend_is_a_backend_the_driver_can_use_without_probing():
+    local = backends.LocalBackend(1, {})
+    for b in (backends.InlineBackend({}), local, _ray_backend(WorkerCrashedError("x"))):
+        assert isinstance(b, backends.Backend), type(b)
+    local.shutdown()
+    assert backends.run_grid is driver.run_grid     # the old import still works
 
 
 def test_a_crashed_ray_worker_is_retried_and_tasks_ask_for_num_envs_cpus(tmp_path):

@@ -1,9 +1,10 @@
 """Where jobs run: in-process, a local pool of ``spawn`` processes, or Ray tasks.
 
-Every backend sends the driver three kinds of events — ``progress``, ``result`` and
-``error`` — and the driver (:func:`run_grid`) is the only process that writes the
-results store. Workers run :func:`ood_suite.evaluator.runner.run_job` on a job's
-``to_dict()``, so nothing but plain data crosses process boundaries.
+Every backend implements :class:`Backend` and sends the driver three kinds of events —
+``progress``, ``result`` and ``error`` — and the driver (:func:`.driver.run_grid`) is the
+only process that writes the results store. Workers run
+:func:`ood_suite.evaluator.runner.run_job` on a job's ``to_dict()``, so nothing but plain
+data crosses process boundaries.
 
 - ``local`` with ``workers >= 1``: one fresh ``spawn`` process per job (a crash or a
   segfault fails that job only; the child gets SIGKILL if the driver dies, so a killed
@@ -38,15 +39,44 @@ import multiprocessing as mp
 import os
 import queue as queue_mod
 import signal
-import sys
-import time
 import traceback
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Protocol, runtime_checkable
 
 from ood_suite.evaluator import PROCESS_ENV, set_process_env
+# run_grid and WORKER_DIED lived here before the driver had a module of its own
+from ood_suite.evaluator.driver import WORKER_DIED, run_grid  # noqa: F401
 from ood_suite.evaluator.protocols import Job
-from ood_suite.evaluator.runner import (STOP, RunOptions, estimate_total_steps,
-                                        install_stop_signal, job_dir, run_job)
+from ood_suite.evaluator.runner import RunOptions, run_job
+from ood_suite.evaluator.stopping import install_stop_signal
+
+#: what poll returns: (kind, job key, payload); kind "progress" (payload: the runner's
+#: progress dict), "result" (the job's result) or "error" (a traceback or why it died)
+Event = tuple[str, str, Any]
+ProgressCallback = Callable[[str, dict], None]
+
+
+@runtime_checkable
+class Backend(Protocol):
+    """Where run_grid's jobs run. Jobs cross as ``Job.to_dict()`` under their key string."""
+
+    #: how many jobs it runs at once (run_grid submits no more)
+    capacity: int
+
+    def submit(self, key: str, job: dict) -> None:
+        """Start the job (or queue it: InlineBackend runs it in the next poll)."""
+
+    def poll(self, timeout: float) -> list[Event]:
+        """The events since the last poll, waiting up to ``timeout`` s for the first."""
+
+    def report_progress_to(self, callback: ProgressCallback) -> None:
+        """A backend whose poll blocks while a job runs calls ``callback(key, progress)``
+        meanwhile; the others return progress events from poll and ignore it."""
+
+    def stop(self) -> None:
+        """SIGTERM reached the driver: ask the running jobs to checkpoint and stop."""
+
+    def shutdown(self, abort: bool = False) -> None:
+        """Release the workers; ``abort``: kill the running jobs first."""
 
 
 class BackendError(RuntimeError):
@@ -110,9 +140,8 @@ class InlineBackend:
 
     def __init__(self, opts: dict):
         self.opts = opts
-        self.on_progress: Callable | None = None
+        self.on_progress: ProgressCallback | None = None
         self.todo: collections.deque = collections.deque()
-        self.events: list = []
 
     def submit(self, key: str, job: dict) -> None:
         self.todo.append((key, job))
@@ -132,6 +161,12 @@ class InlineBackend:
     def _live(self, key: str, d: dict) -> None:
         if self.on_progress is not None:
             self.on_progress(key, d)
+
+    def report_progress_to(self, callback: ProgressCallback) -> None:
+        self.on_progress = callback    # poll runs the whole job: progress cannot wait
+
+    def stop(self) -> None:
+        pass    # the job runs in this process: SIGTERM has set its STOP already
 
     def shutdown(self, abort: bool = False) -> None:
         pass
@@ -217,6 +252,9 @@ class LocalBackend:
                 del self.gpu_of[key]
         return out
 
+    def report_progress_to(self, callback: ProgressCallback) -> None:
+        pass    # progress comes back as events of poll
+
     def stop(self) -> None:
         """Ask every running job to checkpoint and stop (SIGTERM to its worker)."""
         for p in self.procs.values():
@@ -249,8 +287,26 @@ def _ray_job(job: dict, opts: dict, progress_queue) -> dict:
         return {"error": traceback.format_exc()}
 
 
+#: Ray errors of a task whose process (or node) died under it, not of the job's code:
+#: a native crash, Ray's memory monitor, a lost node, or its lost result
+_RAY_WORKER_DIED = {"WorkerCrashedError", "NodeDiedError", "LocalRayletDiedError",
+                    "OutOfMemoryError", "ObjectLostError"}
+
+
+def ray_task_error(e: BaseException) -> str:
+    """The error text of a Ray task whose ``ray.get`` raised: a dead worker reads like one
+    of the local backend (``WORKER_DIED ...``), so run_grid retries it from its checkpoint."""
+    if _RAY_WORKER_DIED & {c.__name__ for c in type(e).__mro__}:
+        why = " ".join(str(e).split())  # one line, like the local backend's
+        return f"{WORKER_DIED} (Ray {type(e).__name__}: {why}) without a result"
+    return f"Ray task failed: {type(e).__name__}: {e}"
+
+
 class RayBackend:
     """One Ray task per job; the driver waits with ``ray.wait`` and writes the results."""
+
+    gpus_per_job: float = 0.0   # __init__ sets it; the default serves a backend built
+                                # without __init__ (the tests' fake Ray)
 
     def __init__(self, workers: int, address: str | None, opts: dict,
                  gpus_per_job: float | None = None):
@@ -302,7 +358,7 @@ class RayBackend:
         return min(max(1, int(job["config"].get("num_envs", 1))), self.node_cpus)
 
     def submit(self, key: str, job: dict) -> None:
-        gpus = getattr(self, "gpus_per_job", 0.0)
+        gpus = self.gpus_per_job
         task = (self.remote.options(num_cpus=self.task_cpus(job), num_gpus=gpus) if gpus
                 else self.remote.options(num_cpus=self.task_cpus(job)))
         self.refs[task.remote(job, self.opts, self.progress)] = key
@@ -335,6 +391,12 @@ class RayBackend:
                 out.append(("result", key, res["result"]))
         return out
 
+    def report_progress_to(self, callback: ProgressCallback) -> None:
+        pass    # progress comes back through a Ray queue, as events of poll
+
+    def stop(self) -> None:
+        pass    # tasks are not signalled: run_grid starts no new one and waits for these
+
     def shutdown(self, abort: bool = False) -> None:
         if abort:
             for ref in self.refs:
@@ -352,7 +414,7 @@ DEFAULT_WORKERS = {"local": 1, "ray": 0}
 
 
 def make_backend(name: str, workers: int | None, address: str | None, opts: dict,
-                 gpus_per_job: float | None = None):
+                 gpus_per_job: float | None = None) -> Backend:
     if workers is None:
         workers = DEFAULT_WORKERS.get(name, 0)
     if name == "local":
@@ -363,177 +425,3 @@ def make_backend(name: str, workers: int | None, address: str | None, opts: dict
     if name == "ray":
         return RayBackend(workers, address, opts, gpus_per_job)
     raise BackendError(f"unknown backend {name!r}; available: local, ray")
-
-
-# -- the driver ----------------------------------------------------------------------
-class _Progress:
-    """The driver's bar: env steps over the grid, steps/s, updates/s, ETA, last return."""
-
-    def __init__(self, total: int, jobs: int, enabled: bool):
-        self.enabled = enabled
-        self.jobs, self.done, self.failed = jobs, 0, 0
-        self.seen: dict[str, int] = {}
-        self.updates: dict[str, int] = {}
-        self.last_return: float | None = None
-        self.t0 = time.monotonic()
-        self.bar = None
-        if enabled:
-            from tqdm import tqdm
-            try:
-                cols = os.get_terminal_size(sys.stderr.fileno()).columns
-            except OSError:
-                cols = 0
-            width = {"dynamic_ncols": True} if cols > 0 else {"ncols": 120}  # 0: a bare pty
-            self.bar = tqdm(total=max(total, 1), unit="step", unit_scale=True,
-                            file=sys.stderr, smoothing=0.1, desc="ood-eval", **width)
-            self._postfix()
-
-    def _postfix(self) -> None:
-        if self.bar is None:
-            return
-        dt = max(time.monotonic() - self.t0, 1e-9)
-        upd = sum(self.updates.values()) / dt
-        ret = "-" if self.last_return is None else f"{self.last_return:.4g}"
-        self.bar.set_postfix_str(f"jobs {self.done + self.failed}/{self.jobs}"
-                                 f"{f' ({self.failed} failed)' if self.failed else ''}, "
-                                 f"{upd:.3g} upd/s, return {ret}", refresh=False)
-
-    def update(self, key: str, d: dict) -> None:
-        steps = int(d.get("steps", 0))
-        delta = steps - self.seen.get(key, 0)
-        self.seen[key] = steps
-        self.updates[key] = int(d.get("updates", 0))
-        if d.get("last_return") is not None:
-            self.last_return = float(d["last_return"])
-        if self.bar is not None:
-            if delta > 0:
-                self.bar.update(delta)
-            self._postfix()
-            self.bar.refresh()
-
-    def finish(self, key: str, total: int, failed: bool) -> None:
-        self.failed += failed
-        self.done += not failed
-        if not failed:
-            self.update(key, {"steps": max(total, self.seen.get(key, 0)),
-                              "updates": self.updates.get(key, 0)})
-        elif self.bar is not None:
-            self._postfix()
-            self.bar.refresh()
-
-    def write(self, msg: str) -> None:
-        if self.bar is not None:
-            self.bar.write(msg, file=sys.stderr)
-        else:
-            print(msg, file=sys.stderr, flush=True)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-
-#: how a job whose worker process died reads (LocalBackend.poll, ray_task_error)
-WORKER_DIED = "worker process died"
-
-#: Ray errors of a task whose process (or node) died under it, not of the job's code:
-#: a native crash, Ray's memory monitor, a lost node, or its lost result
-_RAY_WORKER_DIED = {"WorkerCrashedError", "NodeDiedError", "LocalRayletDiedError",
-                    "OutOfMemoryError", "ObjectLostError"}
-
-
-def ray_task_error(e: BaseException) -> str:
-    """The error text of a Ray task whose ``ray.get`` raised: a dead worker reads like one
-    of the local backend (``WORKER_DIED ...``), so run_grid retries it from its checkpoint."""
-    if _RAY_WORKER_DIED & {c.__name__ for c in type(e).__mro__}:
-        why = " ".join(str(e).split())  # one line, like the local backend's
-        return f"{WORKER_DIED} (Ray {type(e).__name__}: {why}) without a result"
-    return f"Ray task failed: {type(e).__name__}: {e}"
-
-
-def run_grid(jobs: Iterable[Job], store, backend, *, force: bool = False,
-             progress: bool = False, runs_dir: str = "runs", retries: int = 1
-             ) -> dict[str, list[Job]]:
-    """Run every job of the grid not yet done; returns {"done", "skipped", "failed"} (and
-    ``stop_reason``, ``not_started``: after SIGTERM no job starts, the running ones
-    checkpoint and stop — they are stored as failed, and a rerun resumes them).
-
-    A job whose worker process died (a native crash: SIGSEGV in a GL driver, the OOM
-    killer) is started again up to ``retries`` times; it resumes from its last checkpoint,
-    so its result is the one of an uninterrupted run. A Python exception is not retried:
-    it would only repeat. On Ray the same holds: tasks have ``max_retries=0`` and a dead
-    worker or node (``WorkerCrashedError``, ``NodeDiedError``, Ray's OOM killer) is
-    reported as ``WORKER_DIED`` (see :func:`ray_task_error`) and retried here."""
-    jobs = list(jobs)
-    out: dict[str, list[Job]] = {"done": [], "skipped": [], "failed": []}
-    todo = []
-    seen = set()
-    for job in jobs:
-        if job.key in seen:
-            continue
-        seen.add(job.key)
-        row = store.get(job.key)
-        if row is not None and row["status"] == "done" and not force:
-            out["skipped"].append(job)
-        else:
-            todo.append(job)
-    totals = {j.key_str: estimate_total_steps(j) for j in todo}
-    bar = _Progress(sum(totals.values()), len(todo), progress)
-    if isinstance(backend, InlineBackend):
-        backend.on_progress = bar.update
-    pending = collections.deque(todo)
-    running: dict[str, Job] = {}
-    retried: collections.Counter = collections.Counter()
-
-    def on_stop(reason: str) -> None:
-        # no new job; the running ones checkpoint and stop (inline: this process's STOP)
-        getattr(backend, "stop", lambda: None)()
-    previous = install_stop_signal(on_stop)
-    try:
-        while pending or running:
-            while pending and len(running) < backend.capacity and STOP.reason is None:
-                job = pending.popleft()
-                store.mark_running(job.key, job.to_dict(), job_dir(runs_dir, job))
-                backend.submit(job.key_str, job.to_dict())
-                running[job.key_str] = job
-            for kind, key, payload in backend.poll(0.5):
-                job = running.get(key)
-                if job is None:
-                    continue
-                if kind == "progress":
-                    bar.update(key, payload)
-                elif kind == "result":
-                    store.mark_done(job.key, payload)
-                    out["done"].append(job)
-                    del running[key]
-                    bar.finish(key, totals[key], failed=False)
-                elif (kind == "error" and str(payload).startswith(WORKER_DIED)
-                        and retried[key] < retries and STOP.reason is None):
-                    retried[key] += 1
-                    del running[key]
-                    pending.appendleft(job)
-                    bar.write(f"ood-eval: {payload} — {job.spec.agent} {job.spec.env_id} "
-                              f"{job.protocol} seed {job.spec.seed}; starting it again from "
-                              f"its last checkpoint (retry {retried[key]} of {retries})")
-                elif kind == "error":
-                    store.mark_failed(job.key, str(payload))
-                    out["failed"].append(job)
-                    del running[key]
-                    bar.finish(key, totals[key], failed=True)
-                    last = str(payload).strip().splitlines()[-1] if payload else "?"
-                    bar.write(f"ood-eval: job failed: {job.spec.agent} {job.spec.env_id} "
-                              f"{job.protocol} seed {job.spec.seed}: {last}")
-            if STOP.reason is not None and not running:
-                break
-    except BaseException:
-        backend.shutdown(abort=True)
-        bar.close()
-        raise
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
-        out["stop_reason"] = STOP.reason
-        STOP.clear()
-    backend.shutdown()
-    bar.close()
-    out["not_started"] = list(pending) if out["stop_reason"] else []
-    return out

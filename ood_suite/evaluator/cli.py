@@ -364,7 +364,7 @@ def build_grid(a: argparse.Namespace) -> list:
 
 
 def cmd_run(a: argparse.Namespace) -> int:
-    from ood_suite.evaluator import backends, store as S
+    from ood_suite.evaluator import backends, driver, store as S
     from ood_suite.evaluator.checkpoint import FileLock
     jobs = build_grid(a)
     # absolute: Ray tasks may run in another working directory
@@ -387,8 +387,8 @@ def cmd_run(a: argparse.Namespace) -> int:
         except backends.BackendError as e:
             raise UsageError(str(e)) from None
         progress = (not a.no_progress) and sys.stderr.isatty()
-        out = backends.run_grid(jobs, db, backend, force=a.force, progress=progress,
-                                runs_dir=runs_dir, retries=a.retries)
+        out = driver.run_grid(jobs, db, backend, force=a.force, progress=progress,
+                              runs_dir=runs_dir, retries=a.retries)
         rows = [db.get(j.key) for j in jobs]
         db_rows = {j.key_str: r for j, r in zip(jobs, rows)}
         _print(S.format_table([r for r in rows if r is not None]))
