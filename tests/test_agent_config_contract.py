@@ -34,3 +34,17 @@ def test_the_contract_names_what_the_evaluator_adds():
     keys = job_config_keys()
     assert {"obs_mode", "env_kwargs", "target_env_kwargs", "batch_size"} <= keys
     assert "budget" not in keys                         # never put in a job's config
+
+
+@pytest.mark.parametrize("agent", REFERENCE[1:])
+def test_the_budgets_learning_rates_and_clip_reach_every_reference_agent(agent, spaces):
+    # the cpu budget's rates differ from the agents' own defaults (Table 7's); the agent's
+    # default_config used to override them silently
+    from ood_suite.evaluator import budgets, registry
+    job = resolve(JobSpec(agent, ENV, "oracle" if agent == "oracle" else "zeroshot-a",
+                          "cpu", 0, ()))
+    want = {k: budgets.BUDGETS["cpu"][k] for k in budgets.AGENT_FIELDS}
+    assert {k: job.config[k] for k in want} == want
+    assert want["lr_world_model"] != 1e-4           # the case that shows it
+    agent_ = registry.load(agent)(*spaces, dict(job.config, preset="tiny"), 0)
+    assert agent_.cfg["lr_world_model"] == want["lr_world_model"]

@@ -44,6 +44,7 @@ from torch.profiler import record_function
 
 from ood_suite.evaluator.agent import (ADAPT_A, ADAPT_B, EVALUATE, PRETRAIN, SCRATCH,
                                        Agent)
+from ood_suite.evaluator.budgets import AGENT_FIELDS
 
 from .behavior import Behavior
 from .config import BUDGETS, resolve_config
@@ -115,9 +116,13 @@ class DreamerAgent(Agent):
 
     @classmethod
     def default_config(cls, budget: str) -> dict[str, Any]:
+        """The preset's config, less the budget's agent fields (learning rates, clip): the
+        budget sets those, and the config resolved from the job's (``resolve_config``)
+        reads them."""
         if budget not in BUDGETS:
             raise ValueError(f"unknown budget {budget!r}; expected one of {sorted(BUDGETS)}")
-        return cls.resolve_config(None, budget)
+        return {k: v for k, v in cls.resolve_config(None, budget).items()
+                if k not in AGENT_FIELDS}
 
     def __init__(self, observation_space: gym.Space, action_space: gym.spaces.Box,
                  config: Mapping[str, Any] | None = None, seed: int = 0):

@@ -55,6 +55,7 @@ FIELDS: dict[str, Field] = {
 }
 PROTOCOL_FIELDS = tuple(k for k, f in FIELDS.items() if f.kind == "protocol")
 RUNTIME_FIELDS = tuple(k for k, f in FIELDS.items() if f.kind == "runtime")
+AGENT_FIELDS = tuple(k for k, f in FIELDS.items() if f.kind == "agent")
 
 # The budgets side by side, one row per field (FIELDS' order), one column per budget:
 # - smoke: CI, a whole pretrain -> adapt -> evaluate job in about a minute on 2 cores with
