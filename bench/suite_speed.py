@@ -40,7 +40,7 @@ def actions(n: int, dim: int) -> np.ndarray:
 
 def raw_loop(task: str, steps: int, persistent: bool) -> float:
     spec = catalog.TASKS[task]
-    env = suite.load(spec.domain, spec.task, task_kwargs={"random": 0})
+    env = suite.load(spec.domain, spec.dm_task, task_kwargs={"random": 0})
     env.reset()
     acts = actions(steps, env.action_spec().shape[0])
     cam = Camera(env.physics, 64, 64, spec.camera) if persistent else None
@@ -65,7 +65,7 @@ def state_interleaved(task: str, steps: int, chunk: int = 100) -> dict:
     steps in one process (A B A B ...), CPU time pooled per side: a state step is ~0.2-0.6
     ms, so separate runs seconds apart measured the machine's load more than the wrapper."""
     spec = catalog.TASKS[task]
-    raw = suite.load(spec.domain, spec.task, task_kwargs={"random": 0})
+    raw = suite.load(spec.domain, spec.dm_task, task_kwargs={"random": 0})
     raw.reset()
     env = gym.make(f"OOD/{task}-Train-v0", obs_mode="state")
     env.reset(seed=0)

@@ -17,7 +17,7 @@ NAMESPACE = "OOD"
 class Task:
     family: str               # "dmc" or "fetch"
     domain: str               # dm_control domain, or the Fetch task name
-    task: str                 # dm_control task name ("" for Fetch)
+    dm_task: str              # dm_control task name ("" for Fetch)
     camera: int | None        # dm_control camera id rendered by default (Fetch: own camera)
     t_anneal: int             # supplementary Table 6: RND -> symmetry annealing steps
     torso: str | None = None  # body whose mass the Dist splits perturb

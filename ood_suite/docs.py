@@ -35,7 +35,7 @@ def tasks_table() -> str:
             "|---|---|---|---|---|---|---|"]
     for name, t in catalog.TASKS.items():
         base, reward = _FAMILY[t.family]
-        base = base.format(domain=t.domain, task=t.task, Domain=t.domain.capitalize())
+        base = base.format(domain=t.domain, task=t.dm_task, Domain=t.domain.capitalize())
         camera = f"id {t.camera}" if t.camera is not None else "own free camera"
         rows.append(f"| {name} | {base} | {camera} | {_episode(t)} | {t.action_repeat} | "
                     f"{reward} | {t.t_anneal:,} |")

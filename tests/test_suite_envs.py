@@ -91,7 +91,7 @@ def test_the_catalog_episode_is_the_envs():
         env = gym.make(f"OOD/{name}-Train-v0", obs_mode="state").unwrapped
         assert env.action_repeat == t.action_repeat, name
         if t.family == "dmc":
-            assert suite.load(t.domain, t.task)._step_limit == t.episode_steps, name
+            assert suite.load(t.domain, t.dm_task)._step_limit == t.episode_steps, name
         env.close()
     env = gym.make("OOD/FetchReach-Train-v0", obs_mode="state")
     env.reset(seed=0)

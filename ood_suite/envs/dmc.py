@@ -40,7 +40,7 @@ class DMCEnv(OODEnv):
 
     def _build(self) -> None:
         spec = catalog.TASKS[self.task]
-        self._dm = suite.load(spec.domain, spec.task, task_kwargs={"random": 0})
+        self._dm = suite.load(spec.domain, spec.dm_task, task_kwargs={"random": 0})
         self._physics = self._dm.physics
         # the offscreen buffer (640x480 in the models) caps a frame; the render context is
         # made at the first render, so growing it here lets any size up to 1024 render
