@@ -19,7 +19,6 @@ class Task:
     domain: str               # dm_control domain, or the Fetch task name
     dm_task: str              # dm_control task name ("" for Fetch)
     camera: int | None        # dm_control camera id rendered by default (Fetch: own camera)
-    t_anneal: int             # supplementary Table 6: RND -> symmetry annealing steps
     torso: str | None = None  # body whose mass the Dist splits perturb
     goal_task: bool = False   # has a sampled target (UnseenGoal applies)
     notes: str = ""
@@ -54,19 +53,18 @@ _DMC = {"episode_steps": 1000, "action_repeat": 2}
 _FETCH = {"episode_steps": 50, "action_repeat": 1}
 
 TASKS: dict[str, Task] = {
-    "AcrobotSwingup": Task("dmc", "acrobot", "swingup", 0, 200_000, **_DMC),
-    "ReacherHard": Task("dmc", "reacher", "hard", 0, 500_000, goal_task=True, **_DMC),
-    "HopperHop": Task("dmc", "hopper", "hop", 0, 500_000, torso="torso", **_DMC),
-    "WalkerWalk": Task("dmc", "walker", "walk", 0, 500_000, torso="torso", **_DMC),
-    "WalkerRun": Task("dmc", "walker", "run", 0, 500_000, torso="torso", **_DMC),
-    "CheetahRun": Task("dmc", "cheetah", "run", 0, 500_000, torso="torso", **_DMC),
-    "QuadrupedRun": Task("dmc", "quadruped", "run", 2, 1_000_000, torso="torso", **_DMC),
-    "QuadrupedEscape": Task("dmc", "quadruped", "escape", 2, 1_000_000, torso="torso",
-                            **_DMC),
-    "HumanoidWalk": Task("dmc", "humanoid", "walk", 0, 1_000_000, torso="torso", **_DMC),
-    "FetchReach": Task("fetch", "reach", "", None, 200_000, goal_task=True, **_FETCH),
-    "FetchPush": Task("fetch", "push", "", None, 500_000, goal_task=True, **_FETCH),
-    "FetchSlide": Task("fetch", "slide", "", None, 1_000_000, goal_task=True, **_FETCH),
+    "AcrobotSwingup": Task("dmc", "acrobot", "swingup", 0, **_DMC),
+    "ReacherHard": Task("dmc", "reacher", "hard", 0, goal_task=True, **_DMC),
+    "HopperHop": Task("dmc", "hopper", "hop", 0, torso="torso", **_DMC),
+    "WalkerWalk": Task("dmc", "walker", "walk", 0, torso="torso", **_DMC),
+    "WalkerRun": Task("dmc", "walker", "run", 0, torso="torso", **_DMC),
+    "CheetahRun": Task("dmc", "cheetah", "run", 0, torso="torso", **_DMC),
+    "QuadrupedRun": Task("dmc", "quadruped", "run", 2, torso="torso", **_DMC),
+    "QuadrupedEscape": Task("dmc", "quadruped", "escape", 2, torso="torso", **_DMC),
+    "HumanoidWalk": Task("dmc", "humanoid", "walk", 0, torso="torso", **_DMC),
+    "FetchReach": Task("fetch", "reach", "", None, goal_task=True, **_FETCH),
+    "FetchPush": Task("fetch", "push", "", None, goal_task=True, **_FETCH),
+    "FetchSlide": Task("fetch", "slide", "", None, goal_task=True, **_FETCH),
 }
 
 # Train configuration of every task; each variant overrides exactly one axis of it.

@@ -31,14 +31,14 @@ def _fmt(value) -> str:
 
 
 def tasks_table() -> str:
-    rows = ["| task | base env | camera | episode | action repeat | reward | T_anneal |",
-            "|---|---|---|---|---|---|---|"]
+    rows = ["| task | base env | camera | episode | action repeat | reward |",
+            "|---|---|---|---|---|---|"]
     for name, t in catalog.TASKS.items():
         base, reward = _FAMILY[t.family]
         base = base.format(domain=t.domain, task=t.dm_task, Domain=t.domain.capitalize())
         camera = f"id {t.camera}" if t.camera is not None else "own free camera"
         rows.append(f"| {name} | {base} | {camera} | {_episode(t)} | {t.action_repeat} | "
-                    f"{reward} | {t.t_anneal:,} |")
+                    f"{reward} |")
     return "\n".join(rows)
 
 

@@ -19,5 +19,5 @@ def test_every_id_and_variant_is_in_benchmark_md():
 
 
 def test_docs_check_can_fail():
-    text = (ROOT / "BENCHMARK.md").read_text().replace("| 200,000 |", "| 300,000 |", 1)
+    text = (ROOT / "BENCHMARK.md").read_text().replace("| id 2 |", "| id 3 |", 1)
     assert docs.render(text) != text

@@ -148,6 +148,17 @@ def test_augmentations_keep_shape_dtype_and_are_seeded():
 
 
 # --- exploration ---------------------------------------------------------------------------
+def test_table6_t_anneal_of_every_suite_task():
+    """Supplementary Table 6, pinned: DreamSAC's table covers every task of the suite."""
+    from ood_suite import catalog
+    table6 = {"AcrobotSwingup": 200_000, "ReacherHard": 500_000, "HopperHop": 500_000,
+              "WalkerWalk": 500_000, "WalkerRun": 500_000, "CheetahRun": 500_000,
+              "QuadrupedRun": 1_000_000, "QuadrupedEscape": 1_000_000,
+              "HumanoidWalk": 1_000_000, "FetchReach": 200_000, "FetchPush": 500_000,
+              "FetchSlide": 1_000_000}
+    assert {t: scaled_t_anneal(f"OOD/{t}-Train-v0", None) for t in catalog.TASKS} == table6
+
+
 def test_annealing_weight_and_table6_scaling():
     assert [anneal_weight(t, 100) for t in (-5, 0, 25, 100, 1e6)] == [0.0, 0.0, 0.25, 1.0, 1.0]
     assert anneal_weight(10, 0) == 1.0
@@ -155,6 +166,7 @@ def test_annealing_weight_and_table6_scaling():
     assert scaled_t_anneal("OOD/AcrobotSwingup-UnseenGravity-v0", 100_000) == 10_000
     assert scaled_t_anneal("OOD/HumanoidWalk-Train-v0", 2_000_000) == 1_000_000
     assert scaled_t_anneal(None, 10) is None
+    assert scaled_t_anneal("Pendulum-v1", 10) is None          # not a suite task
     agent = tiny()
     agent.begin_phase(PRETRAIN, env_id="OOD/FetchPush-Train-v0", total_steps=20_000)
     assert agent.t_anneal == 5_000

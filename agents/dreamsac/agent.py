@@ -44,7 +44,8 @@ from ood_suite.evaluator.agent import EXPLORE, PRETRAIN
 
 from .behavior import DreamSACBehavior
 from .config import EXPLORATION, resolve_config
-from .exploration import AnnealedSymmetry, WindowedMeanStd, anneal_weight, scaled_t_anneal
+from .exploration import (T_ANNEAL_UNKNOWN_TASK, AnnealedSymmetry, WindowedMeanStd,
+                          anneal_weight, scaled_t_anneal)
 from .world_model import SlotDecoder, SlotHamiltonianDynamics, ViewpointLoss, make_trunk
 
 __all__ = ["DreamSAC", "smoothness_penalty"]
@@ -126,7 +127,7 @@ class DreamSAC(DreamerAgent):
         if self.cfg["exploration"] == "symmetry_only":
             return 1.0
         if self.t_anneal is None:     # no task known: Acrobot's Table 6 value, unscaled
-            return anneal_weight(self.env_steps, 200_000)
+            return anneal_weight(self.env_steps, T_ANNEAL_UNKNOWN_TASK)
         return anneal_weight(self.env_steps, self.t_anneal)
 
     def policy(self, obs: Any, is_first: np.ndarray, state: Any, mode: str):

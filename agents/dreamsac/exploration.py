@@ -40,11 +40,22 @@ from agents.dreamer.dists import TwoHot
 from agents.dreamer.nets import MLP, adam
 from agents.dreamer.streams import Imagined, ReplayContext, RewardStream
 
-__all__ = ["anneal_weight", "scaled_t_anneal", "symmetry_reward", "real_symmetry_reward",
+__all__ = ["T_ANNEAL", "anneal_weight", "scaled_t_anneal", "symmetry_reward", "real_symmetry_reward",
            "WindowedMeanStd", "AnnealedSymmetry", "INTR_SOURCES"]
 
 INTR_SOURCES = ("real", "imagined")
 PAPER_PRETRAIN_STEPS = 2_000_000
+
+# Supplementary Table 6: env steps over which the exploration reward anneals from RND to
+# the symmetry reward (Eq. 18), per suite task, at the paper's PAPER_PRETRAIN_STEPS.
+T_ANNEAL: dict[str, int] = {
+    "AcrobotSwingup": 200_000, "ReacherHard": 500_000, "HopperHop": 500_000,
+    "WalkerWalk": 500_000, "WalkerRun": 500_000, "CheetahRun": 500_000,
+    "QuadrupedRun": 1_000_000, "QuadrupedEscape": 1_000_000, "HumanoidWalk": 1_000_000,
+    "FetchReach": 200_000, "FetchPush": 500_000, "FetchSlide": 1_000_000,
+}
+# the value used when no task is known (no env ID, or one outside the suite): Acrobot's
+T_ANNEAL_UNKNOWN_TASK = T_ANNEAL["AcrobotSwingup"]
 
 
 def anneal_weight(t: float, t_anneal: float) -> float:
@@ -56,17 +67,16 @@ def anneal_weight(t: float, t_anneal: float) -> float:
 
 def scaled_t_anneal(env_id: str | None, pretrain_steps: int | None,
                     reference: int = PAPER_PRETRAIN_STEPS) -> int | None:
-    """Table 6's T_anneal of the env's task, scaled by pretrain_steps / 2·10⁶ (the paper's
-    pretraining length), so the RND → symmetry switch happens at the same fraction of a
-    shorter run. None when the task is unknown."""
+    """Table 6's T_anneal of the env's task (``T_ANNEAL``), scaled by pretrain_steps / 2·10⁶
+    (the paper's pretraining length), so the RND → symmetry switch happens at the same
+    fraction of a shorter run. None when the task is unknown."""
     if env_id is None:
         return None
-    from ood_suite.catalog import TASKS, entry
+    from ood_suite.catalog import entry
     try:
-        task = entry(env_id).task
+        t = T_ANNEAL[entry(env_id).task]
     except KeyError:
         return None
-    t = TASKS[task].t_anneal
     if pretrain_steps:
         t = t * pretrain_steps / reference
     return max(1, int(round(t)))
