@@ -2,11 +2,13 @@
 
 Registration (`ood_suite.registration`), `ood-suite list`, BENCHMARK.md's tables (checked
 by a test) and the test suite are all derived from the data below. Adding a task or a
-variant is one entry here.
+variant is one entry here; a shift kwarg is one row of SHIFT_KWARGS (its validation, its
+docs and its tests follow from the row) plus the code that applies it to the model.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any, Mapping
 
 ENV_VERSION = "v0"
@@ -67,20 +69,6 @@ TASKS: dict[str, Task] = {
     "FetchSlide": Task("fetch", "slide", "", None, goal_task=True, **_FETCH),
 }
 
-# Train configuration of every task; each variant overrides exactly one axis of it.
-# goal_band: fractions of the workspace radius between which goals are drawn.
-TRAIN_DEFAULTS: dict[str, Any] = {
-    "azimuth_range": (0.0, 0.0),
-    "elevation": None,          # None: the task's standard camera elevation
-    "gravity_scale": 1.0,
-    "friction_scale": 1.0,
-    "n_objects": 1,
-    "goal_band": (0.0, 0.5),
-    "block_mass": 2.0,
-    "dist_split": None,
-    "camera": "task",
-}
-
 # Named camera settings (the `camera` kwarg). "task": the task's own camera (DMC: the
 # camera DreamerV3 renders; Fetch: the suite's view), its own elevation. "paper": the
 # supplementary's Train camera (§8.2): azimuth 0 deg, elevation PAPER_ELEVATION deg below
@@ -88,17 +76,6 @@ TRAIN_DEFAULTS: dict[str, Any] = {
 # what that shows per task). UnseenView turns either about the vertical axis.
 CAMERA_SETTINGS = ("task", "paper")
 PAPER_ELEVATION = 15.0
-
-# Valid ranges of the shift kwargs (closed intervals); a value outside -> ValueError.
-KWARG_RANGES: dict[str, tuple[float, float]] = {
-    "azimuth_range": (-180.0, 180.0),
-    "elevation": (-89.0, 90.0),
-    "gravity_scale": (0.1, 3.0),
-    "friction_scale": (0.05, 5.0),
-    "n_objects": (1, 3),
-    "goal_band": (0.0, 1.0),
-    "block_mass": (0.1, 50.0),
-}
 
 # Distribution-extrapolation splits (DistTrain / UnseenDist): each factor multiplies its
 # nominal model value. DistTrain draws every factor from the lower TRAIN_FRACTION of its
@@ -112,6 +89,75 @@ DIST_RANGES: dict[str, tuple[float, float]] = {
 }
 DIST_TRAIN_FRACTION = 0.8
 DIST_TASKS = ("WalkerWalk", "WalkerRun", "CheetahRun")
+BLOCK_TASKS = ("FetchPush", "FetchSlide")                          # a Fetch block to shift
+GOAL_TASKS = tuple(t for t, s in TASKS.items() if s.goal_task)     # a sampled target
+
+
+@dataclass(frozen=True)
+class ShiftKwarg:
+    """One shift kwarg of ``gym.make``: what ``shifts.resolve_params`` validates, what
+    BENCHMARK.md's kwarg table says and what the tests try, from this row alone."""
+    name: str
+    kind: str                # "float", "int", "pair" (low <= high floats) or "choice"
+    valid: tuple             # closed interval (lo, hi); the choices for "choice"
+    train: Any               # the Train value
+    tasks: tuple[str, ...] | None   # the tasks a non-Train value applies to (None: all)
+    doc: str                 # its meaning, one line of BENCHMARK.md
+    optional: bool = False   # None is valid too ("not set")
+    # the variant's own value only: it says which env this is, not a severity
+    fixed_by_id: bool = False
+
+    @property
+    def valid_text(self) -> str:
+        """The valid values in words (error messages and BENCHMARK.md)."""
+        if self.kind == "choice":
+            return ", ".join(map(repr, self.valid))
+        lo, hi = self.valid
+        if self.kind == "int":
+            ints = [str(i) for i in range(lo, hi + 1)]
+            if len(ints) > 5:
+                return f"an integer in [{lo}, {hi}]"
+            return "the integer " + (ints[0] if len(ints) == 1 else
+                                     f"{', '.join(ints[:-1])} or {ints[-1]}")
+        if self.kind == "pair":
+            return f"a pair (low, high) in [{lo}, {hi}], low <= high"
+        return f"[{lo}, {hi}]" + (" or None" if self.optional else "")
+
+
+# The shift kwargs: Train is every row's `train` value; each variant sets exactly one axis
+# to another value (VARIANTS). A new kwarg is a row here and the code that applies it.
+SHIFT_KWARGS: dict[str, ShiftKwarg] = {k.name: k for k in (
+    ShiftKwarg("azimuth_range", "pair", (-180.0, 180.0), (0.0, 0.0), None,
+               "camera azimuth shift ~ U[low, high] deg per episode, about the look-at point"),
+    ShiftKwarg("elevation", "float", (-89.0, 90.0), None, None,
+               "camera elevation (deg below the horizon); `None` = the task's camera",
+               optional=True),
+    ShiftKwarg("gravity_scale", "float", (0.1, 3.0), 1.0, None, "multiplies `opt.gravity`"),
+    ShiftKwarg("friction_scale", "float", (0.05, 5.0), 1.0, None,
+               "multiplies the sliding friction of every geom"),
+    ShiftKwarg("n_objects", "int", (1, 3), 1, BLOCK_TASKS,
+               "dynamic blocks: the goal block `object0` and pushable distractors"),
+    ShiftKwarg("goal_band", "pair", (0.0, 1.0), (0.0, 0.5), GOAL_TASKS,
+               "goals drawn between these fractions of the workspace radius, uniformly in "
+               "area (FetchReach: in volume, 3-D)"),
+    ShiftKwarg("block_mass", "float", (0.1, 50.0), 2.0, BLOCK_TASKS,
+               "kg, Fetch block `object0`, inertia scaled with it"),
+    ShiftKwarg("dist_split", "choice", (None, "train", "test"), None, DIST_TASKS,
+               '`"train"` (lower 80 %) or `"test"` (upper 20 %) of the Dist ranges; another '
+               "value than the ID's raises `ValueError`, and so does passing a factor the "
+               "split draws (`friction_scale`)", fixed_by_id=True),
+    ShiftKwarg("camera", "choice", CAMERA_SETTINGS, "task", None,
+               "`\"task\"`: the task's own camera and elevation; `\"paper\"`: the "
+               f"supplementary's Train camera, azimuth 0°, elevation {PAPER_ELEVATION:g}° (see "
+               "Train configuration); `elevation` cannot be passed with `\"paper\"`"),
+)}
+
+# Views of SHIFT_KWARGS (read-only; edit the table): the Train value and the valid
+# interval of each kwarg.
+TRAIN_DEFAULTS: Mapping[str, Any] = MappingProxyType(
+    {k: r.train for k, r in SHIFT_KWARGS.items()})
+KWARG_RANGES: Mapping[str, tuple[float, float]] = MappingProxyType(
+    {k: r.valid for k, r in SHIFT_KWARGS.items() if r.kind != "choice"})
 
 _NO_CONTACT = "nothing touches anything: contact friction never acts"
 _DIST_FIELDS = ("body_mass, body_inertia of the torso; mj_setConst; dof_damping (all dofs); "
@@ -125,7 +171,7 @@ VARIANTS: dict[str, Variant] = {
         fields="DMC: cam_poscom0 + cam_mat0 (tracking cameras) or cam_pos + cam_quat "
                "(fixed); Fetch: the free render camera's azimuth"),
     "UnseenObject": Variant(
-        "objects", {"n_objects": 3}, ("FetchPush", "FetchSlide"),
+        "objects", {"n_objects": 3}, BLOCK_TASKS,
         "3 dynamic blocks instead of 1 (the goal block and two pushable distractors)",
         fields="model built with free bodies object1, object2 (placed at reset)"),
     "UnseenGoal": Variant(
@@ -143,7 +189,7 @@ VARIANTS: dict[str, Variant] = {
         # can touch the table (measured practically inert: PRACTICALLY_INERT)
         inert={"ReacherHard": _NO_CONTACT, "AcrobotSwingup": _NO_CONTACT}),
     "HeavyBlock": Variant(
-        "block_mass", {"block_mass": 10.0}, ("FetchPush", "FetchSlide"),
+        "block_mass", {"block_mass": 10.0}, BLOCK_TASKS,
         "block mass 2 kg -> 10 kg (inertia scaled with it)",
         fields="body_mass, body_inertia of object0; mj_setConst"),
     "DistTrain": Variant(

@@ -1,8 +1,9 @@
 """Shift parameters: validation, per-episode context sampling, and edits of a live MjModel.
 
 Everything here is shared by the DMC and Fetch families, so a shift means the same thing
-on every task: a variant is a set of kwargs (catalog.VARIANTS) and these functions turn
-kwargs into an episode context and the context into model fields.
+on every task: a variant is a set of kwargs (catalog.VARIANTS), each checked against its
+row of catalog.SHIFT_KWARGS, and these functions turn kwargs into an episode context and
+the context into model fields.
 """
 from __future__ import annotations
 
@@ -54,78 +55,78 @@ def freeze(value: Any) -> Any:
     return value
 
 
-def resolve_params(task: str, variant: str, overrides: Mapping[str, Any]) -> dict[str, Any]:
-    """Train defaults <- variant kwargs <- user overrides, validated.
+def _number(value: Any, integer: bool = False) -> bool:
+    """A real number (an integer if ``integer``), not a bool: bool is an int subclass, so
+    gravity_scale=True would pass as 1.0 and n_objects=2.0 would pass ``in (1, 2, 3)``."""
+    kinds = (int, np.integer) if integer else (int, float, np.integer, np.floating)
+    return isinstance(value, kinds) and not isinstance(value, (bool, np.bool_))
 
-    Raises TypeError for an unknown kwarg and ValueError (naming the valid range) for a
-    value out of range or a shift that does not apply to the task.
+
+def check_kwarg(kw: catalog.ShiftKwarg, value: Any) -> Any:
+    """``value`` of the shift kwarg ``kw`` checked against its row of catalog.SHIFT_KWARGS
+    and in its canonical type (float, int, a pair of floats or the choice itself); a
+    ValueError naming the valid values otherwise."""
+    name = kw.name
+    if kw.kind == "choice":
+        if value not in kw.valid:
+            raise ValueError(f"{name}={value!r}; valid: {kw.valid_text}")
+        return value
+    if value is None and kw.optional:
+        return None
+    lo, hi = kw.valid
+    if kw.kind == "pair":
+        if not (isinstance(value, (tuple, list)) and len(value) == 2):
+            raise ValueError(f"{name} must be a pair (low, high), got {value!r}")
+        if not all(_number(v) and lo <= v <= hi for v in value):
+            raise ValueError(f"{name}={tuple(value)!r} is out of range; valid: {kw.valid_text}")
+        if value[0] > value[1]:
+            raise ValueError(f"{name}={tuple(value)} must have low <= high")
+        return (float(value[0]), float(value[1]))
+    if not (_number(value, integer=kw.kind == "int") and lo <= value <= hi):
+        raise ValueError(f"{name}={value!r} is out of range; valid: {kw.valid_text}")
+    return int(value) if kw.kind == "int" else float(value)
+
+
+def resolve_params(task: str, variant: str, overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """Train defaults <- variant kwargs <- user overrides, validated (catalog.SHIFT_KWARGS).
+
+    Raises TypeError for an unknown kwarg and ValueError (naming the valid values) for a
+    value out of range, a shift that does not apply to the task, or a combination of
+    kwargs that contradicts itself or the ID.
     """
-    unknown = set(overrides) - set(catalog.TRAIN_DEFAULTS)
+    unknown = set(overrides) - set(catalog.SHIFT_KWARGS)
     if unknown:
-        valid = ", ".join(sorted(set(catalog.TRAIN_DEFAULTS) | set(ENV_KWARGS)))
+        valid = ", ".join(sorted(set(catalog.SHIFT_KWARGS) | set(ENV_KWARGS)))
         raise TypeError(f"unknown kwarg(s) {sorted(unknown)} for OOD/{task}-{variant}; "
                         f"valid: {valid}")
     own = catalog.VARIANTS[variant].kwargs
     p = {**catalog.TRAIN_DEFAULTS, **own, **overrides}
-    if p["camera"] not in catalog.CAMERA_SETTINGS:
-        raise ValueError(f"camera={p['camera']!r}; valid: "
-                         f"{', '.join(map(repr, catalog.CAMERA_SETTINGS))}")
+    for name, kw in catalog.SHIFT_KWARGS.items():
+        p[name] = check_kwarg(kw, p[name])
     if p["camera"] == "paper":
         if p["elevation"] is not None:
             raise ValueError("elevation cannot be set with camera='paper': it fixes the "
                              f"elevation at {catalog.PAPER_ELEVATION:g} deg")
         p["elevation"] = catalog.PAPER_ELEVATION
-
-    def in_range(name: str, value: float) -> None:
-        lo, hi = catalog.KWARG_RANGES[name]
-        # bool is an int subclass: gravity_scale=True would pass as 1.0
-        if (isinstance(value, (bool, np.bool_))
-                or not isinstance(value, (int, float, np.integer, np.floating))
-                or not lo <= value <= hi):
-            raise ValueError(f"{name}={value!r} is out of range; valid: [{lo}, {hi}]")
-
-    for name in ("azimuth_range", "goal_band"):
-        pair = p[name]
-        if not (isinstance(pair, (tuple, list)) and len(pair) == 2):
-            raise ValueError(f"{name} must be a pair (low, high), got {pair!r}")
-        for v in pair:
-            in_range(name, v)
-        if pair[0] > pair[1]:
-            raise ValueError(f"{name}={tuple(pair)} must have low <= high")
-        p[name] = (float(pair[0]), float(pair[1]))
-    for name in ("gravity_scale", "friction_scale", "block_mass"):
-        in_range(name, p[name])
-        p[name] = float(p[name])
-    if p["elevation"] is not None:
-        in_range("elevation", p["elevation"])
-        p["elevation"] = float(p["elevation"])
-    n = p["n_objects"]    # a count: 2.0 would pass `in (1, 2, 3)`, then break the model
-    if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)) \
-            or n not in (1, 2, 3):
-        raise ValueError(f"n_objects={n!r} is out of range; valid: the integer 1, 2 or 3")
-    p["n_objects"] = int(n)
-
-    def only_for(name: str, tasks: tuple[str, ...], changed: bool) -> None:
-        if changed and task not in tasks:
-            raise ValueError(f"{name} does not apply to {task}; it applies to {', '.join(tasks)}")
-
-    only_for("n_objects", ("FetchPush", "FetchSlide"), p["n_objects"] != 1)
-    only_for("block_mass", ("FetchPush", "FetchSlide"),
-             p["block_mass"] != catalog.TRAIN_DEFAULTS["block_mass"])
-    goal_tasks = tuple(t for t, s in catalog.TASKS.items() if s.goal_task)
-    only_for("goal_band", goal_tasks, p["goal_band"] != catalog.TRAIN_DEFAULTS["goal_band"])
-    if p["dist_split"] not in (None, "train", "test"):
-        raise ValueError(f"dist_split={p['dist_split']!r}; valid: None, 'train', 'test'")
-    only_for("dist_split", catalog.DIST_TASKS, p["dist_split"] is not None)
-    if p["dist_split"] is not None and "friction_scale" in overrides:
-        raise ValueError("friction_scale cannot be set with dist_split: the split samples it")
-    if p["dist_split"] != own.get("dist_split"):
-        # the split is what DistTrain / UnseenDist are, not a severity: another value would
-        # build another ID's env under this one's name (and its eval_seeds)
-        other = {None: "Train", "train": "DistTrain", "test": "UnseenDist"}.get(p["dist_split"])
-        hint = f"; make OOD/{task}-{other}-v0 instead" if other else ""
-        raise ValueError(f"dist_split={p['dist_split']!r} contradicts OOD/{task}-{variant}-v0 "
-                         f"(dist_split={own.get('dist_split')!r}){hint}")
+    for name, kw in catalog.SHIFT_KWARGS.items():
+        if kw.tasks is not None and task not in kw.tasks and p[name] != kw.train:
+            raise ValueError(f"{name} does not apply to {task}; it applies to "
+                             f"{', '.join(kw.tasks)}")
+    drawn = [name for name in catalog.DIST_RANGES if name in overrides]
+    if p["dist_split"] is not None and drawn:
+        raise ValueError(f"{', '.join(drawn)} cannot be set with dist_split: the split "
+                         f"samples it")
+    for name, kw in catalog.SHIFT_KWARGS.items():
+        ours = own.get(name, kw.train)
+        if kw.fixed_by_id and p[name] != ours:
+            # the value is what the variant is, not a severity: another value would build
+            # another ID's env under this one's name (and its eval_seeds)
+            other = next((v for v, var in catalog.VARIANTS.items()
+                          if var.kwargs == ({} if p[name] == kw.train else {name: p[name]})
+                          and catalog.Entry(task, v) in catalog.ENTRIES), None)
+            hint = f"; make OOD/{task}-{other}-v0 instead" if other else ""
+            raise ValueError(f"{name}={p[name]!r} contradicts OOD/{task}-{variant}-v0 "
+                             f"({name}={ours!r}){hint}")
     return p
 
 

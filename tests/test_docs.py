@@ -19,5 +19,8 @@ def test_every_id_and_variant_is_in_benchmark_md():
 
 
 def test_docs_check_can_fail():
-    text = (ROOT / "BENCHMARK.md").read_text().replace("| id 2 |", "| id 3 |", 1)
-    assert docs.render(text) != text
+    committed = (ROOT / "BENCHMARK.md").read_text()
+    for old, new in (("| id 2 |", "| id 3 |"), ("| [0.1, 3.0] |", "| [0.1, 4.0] |")):
+        assert old in committed
+        text = committed.replace(old, new, 1)
+        assert docs.render(text) != text
