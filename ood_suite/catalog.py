@@ -22,7 +22,7 @@ class Task:
     dm_task: str              # dm_control task name ("" for Fetch)
     camera: int | None        # dm_control camera id rendered by default (Fetch: own camera)
     torso: str | None = None  # body whose mass the Dist splits perturb
-    goal_task: bool = False   # has a sampled target (UnseenGoal applies)
+    goal_task: bool = False   # has a sampled target (goal_band applies: GOAL_TASKS)
     notes: str = ""
     # control steps per episode (DMC: dm_control's time limit; Fetch: the suite's own
     # truncation), and the action repeat the env uses unless given one
