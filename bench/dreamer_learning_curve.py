@@ -41,8 +41,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def job_of(agent: str, env: str, budget: str, overrides: list[str], seed: int):
-    from ood_suite.evaluator.protocols import JobSpec, parse_overrides, resolve
-    return resolve(JobSpec(agent, env, "oracle", budget, seed, parse_overrides(overrides)))
+    from ood_suite.evaluator.protocols import JobRequest, parse_overrides, resolve
+    return resolve(JobRequest(agent, env, "oracle", budget, seed, parse_overrides(overrides)))
 
 
 def run(agent: str, env: str, budget: str, overrides: list[str], seed: int, results: str,
@@ -66,7 +66,7 @@ def stored_row(job, results: str) -> dict:
     finally:
         db.close()
     if row is None or row.get("status") != "done":
-        raise SystemExit(f"no finished result for {job.spec.agent} in {results}")
+        raise SystemExit(f"no finished result for {job.request.agent} in {results}")
     return row
 
 

@@ -48,10 +48,10 @@ def main(argv=None) -> int:
     found = Checkpoints(os.path.join(job_dir, "ckpt"), job_dir).latest_good()
     if found is None:
         raise SystemExit(f"no good checkpoint in {job_dir}")
-    env = gym.make(job.spec.env_id)
-    agent = load(job.spec.agent)(env.observation_space, env.action_space, dict(job.config), 0)
+    env = gym.make(job.request.env_id)
+    agent = load(job.request.agent)(env.observation_space, env.action_space, dict(job.config), 0)
     agent.load(os.path.join(found[0], "agent"))
-    agent.begin_phase(EVALUATE, episodes=1, env_id=job.spec.env_id, num_envs=1)
+    agent.begin_phase(EVALUATE, episodes=1, env_id=job.request.env_id, num_envs=1)
     wm, dyn = agent.wm, agent.wm.dynamics
     obs, _ = env.reset(seed=a.seed)
     env.close()

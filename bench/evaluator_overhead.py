@@ -32,7 +32,7 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 import ood_suite  # noqa: E402,F401
-from ood_suite.evaluator.protocols import JobSpec, resolve  # noqa: E402
+from ood_suite.evaluator.protocols import JobRequest, resolve  # noqa: E402
 from ood_suite.evaluator.runner import RunOptions, env_kwargs_for, run_job  # noqa: E402
 
 
@@ -94,7 +94,7 @@ def main() -> None:
     a = ap.parse_args()
     from ood_suite.evaluator.protocols import parse_overrides
     over = (("obs_mode", a.obs_mode),) + parse_overrides(a.set)
-    job = resolve(JobSpec("random", a.env, "zeroshot-a", a.budget, 0, over))
+    job = resolve(JobRequest("random", a.env, "zeroshot-a", a.budget, 0, over))
     print(f"job: {a.env} {a.budget} obs_mode={a.obs_mode}: "
           + ", ".join(f"{s.phase} {s.steps} on {s.env_id}" for s in job.stages))
     print(f"train: batch {job.config['batch_size']} x {job.config['seq_len']}, ratio "

@@ -39,11 +39,11 @@ def actions(n: int, dim: int) -> np.ndarray:
 
 
 def raw_loop(task: str, steps: int, persistent: bool) -> float:
-    spec = catalog.TASKS[task]
-    env = suite.load(spec.domain, spec.dm_task, task_kwargs={"random": 0})
+    info = catalog.TASKS[task]
+    env = suite.load(info.domain, info.dm_task, task_kwargs={"random": 0})
     env.reset()
     acts = actions(steps, env.action_spec().shape[0])
-    cam = Camera(env.physics, 64, 64, spec.camera) if persistent else None
+    cam = Camera(env.physics, 64, 64, info.camera) if persistent else None
     t0 = 0.0
     for i, a in enumerate(acts):
         if i == WARMUP:
@@ -56,7 +56,7 @@ def raw_loop(task: str, steps: int, persistent: bool) -> float:
             cam.update()
             np.array(cam.render(), copy=True)
         else:
-            env.physics.render(64, 64, camera_id=spec.camera)
+            env.physics.render(64, 64, camera_id=info.camera)
     return (steps - WARMUP) / (clock() - t0)
 
 
@@ -64,8 +64,8 @@ def state_interleaved(task: str, steps: int, chunk: int = 100) -> dict:
     """Raw dm_control and the suite in state mode, alternating in chunks of ``chunk`` agent
     steps in one process (A B A B ...), CPU time pooled per side: a state step is ~0.2-0.6
     ms, so separate runs seconds apart measured the machine's load more than the wrapper."""
-    spec = catalog.TASKS[task]
-    raw = suite.load(spec.domain, spec.dm_task, task_kwargs={"random": 0})
+    info = catalog.TASKS[task]
+    raw = suite.load(info.domain, info.dm_task, task_kwargs={"random": 0})
     raw.reset()
     env = gym.make(f"OOD/{task}-Train-v0", obs_mode="state")
     env.reset(seed=0)

@@ -82,7 +82,7 @@ def run_table(name: str, ctx, *, run: bool, backend_factory=None, executor=None,
     resolved = grid.resolve_cells(mod.cells(ctx), ctx.budget, ctx.seeds, ctx.overrides)
     if resolved:
         counts["unavailable_cells"] = sum(1 for r in resolved if r.reason)
-        versions.update((j.spec.agent, j.code_version) for j in grid.all_jobs(resolved))
+        versions.update((j.request.agent, j.code_version) for j in grid.all_jobs(resolved))
         if run:
             c = grid.run_missing(resolved, ctx.store,
                                  backend_factory() if backend_factory else None,

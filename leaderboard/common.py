@@ -136,7 +136,7 @@ def dmc_caps(resolved: Sequence[ResolvedCell]) -> list[tuple[int, int, int]]:
         for j in rc.jobs:
             steps = j.config.get("episode_steps")
             try:
-                task = catalog.entry(j.spec.env_id).spec
+                task = catalog.entry(j.request.env_id).task_info
             except KeyError:      # not a suite env: its episode is not known here
                 continue
             if not steps or task.family == "fetch":

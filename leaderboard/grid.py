@@ -93,7 +93,7 @@ def resolve_cells(cells: Iterable[Cell], budget: str, seeds: Sequence[int],
         cls = agent_class(cell.agent)
         proto = cell.protocol or getattr(cls, "default_protocol", "zeroshot-a")
         try:
-            jobs = [P.resolve(P.JobSpec(cell.agent, cell.env, proto, budget, int(s),
+            jobs = [P.resolve(P.JobRequest(cell.agent, cell.env, proto, budget, int(s),
                                         tuple(overrides) + tuple(cell.overrides)), cls)
                     for s in (seeds if cell.seeds is None else cell.seeds)]
         except P.ConfigError as e:

@@ -34,15 +34,15 @@ def fmt_est(est: Estimate | None, digits: int | str = 1, missing_reason: str | N
 
     ``digits``: decimals, or a format spec such as ``".3g"`` (small measured values)."""
     if isinstance(digits, str):
-        spec = digits
+        fmt = digits
     else:
-        spec = f".{digits}f"
+        fmt = f".{digits}f"
     if est is None:
         return MISSING + (f" ({missing_reason})" if missing_reason else "")
     n = f"n={est.n}" + (f" of {expected_n}" if expected_n and est.n < expected_n else "")
     if est.lo is None:
-        return f"{est.mean:{spec}} (no CI, {n})"
-    return f"{est.mean:{spec}} [{est.lo:{spec}}, {est.hi:{spec}}] ({n})"
+        return f"{est.mean:{fmt}} (no CI, {n})"
+    return f"{est.mean:{fmt}} [{est.lo:{fmt}}, {est.hi:{fmt}}] ({n})"
 
 
 def fmt_paper(entry: Mapping[str, Any] | None, digits: int | None = None, unit: str = "") -> str:

@@ -55,7 +55,7 @@ def _seeded(seed: int):
 def family_of(env_id: str) -> str:
     from ood_suite import catalog
     try:
-        return catalog.entry(env_id).spec.family
+        return catalog.entry(env_id).task_info.family
     except KeyError:
         return "fetch" if "Fetch" in env_id else "dmc"
 

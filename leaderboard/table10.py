@@ -71,11 +71,11 @@ def measurements(ctx: Context, resolved) -> list[Measurement]:
     out = []
     for job in rc.jobs:
         cfg = {"job_key": job.key_str, "env": ENV, "horizon": HORIZON,
-               "episodes": EPISODES.get(ctx.budget, 2), "seed": job.spec.seed,
+               "episodes": EPISODES.get(ctx.budget, 2), "seed": job.request.seed,
                "integrators": [k for _, k in INTEGRATORS]}
         where = {"job_dir": os.path.abspath(job_dir(ctx.runs_dir, job))}
-        out.append(Measurement(NAME, f"integrators-s{job.spec.seed}",
-                               "leaderboard.table10:measure", ctx.budget, job.spec.seed,
+        out.append(Measurement(NAME, f"integrators-s{job.request.seed}",
+                               "leaderboard.table10:measure", ctx.budget, job.request.seed,
                                cfg, (AGENT,), _blocked(rc, ctx, job), where))
     return out
 
@@ -93,7 +93,7 @@ def measure(config: Mapping[str, Any]) -> dict[str, Any]:
         raise RuntimeError(f"no good checkpoint in {config['job_dir']}")
     # the env exactly as the model job built it (image size, action repeat, obs mode)
     from ood_suite.evaluator.runner import env_kwargs_for
-    env = gym.make(config["env"], **env_kwargs_for(config["env"], job.config, job.spec.env_id))
+    env = gym.make(config["env"], **env_kwargs_for(config["env"], job.config, job.request.env_id))
     h, n = int(config["horizon"]), int(config["episodes"])
     rng = np.random.default_rng(int(config["seed"]))
     agent = agent_class(AGENT)(env.observation_space, env.action_space, dict(job.config),

@@ -282,7 +282,7 @@ class Entry:
         return f"{NAMESPACE}/{self.task}-{self.variant}-{ENV_VERSION}"
 
     @property
-    def spec(self) -> Task:
+    def task_info(self) -> Task:
         return TASKS[self.task]
 
     @property

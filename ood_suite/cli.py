@@ -11,9 +11,9 @@ from ood_suite import catalog
 def catalog_rows() -> list[dict]:
     rows = []
     for e in catalog.ENTRIES:
-        spec, var = e.spec, catalog.VARIANTS[e.variant]
+        info, var = e.task_info, catalog.VARIANTS[e.variant]
         rows.append({"id": e.env_id, "task": e.task, "variant": e.variant,
-                     "family": spec.family, "axis": var.axis,
+                     "family": info.family, "axis": var.axis,
                      "shift": {k: list(v) if isinstance(v, tuple) else v
                                for k, v in e.kwargs.items()},
                      "train_id": e.train_id, "source": e.source,

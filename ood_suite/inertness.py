@@ -61,8 +61,8 @@ def measure(env_id: str, seeds: tuple[int, ...] = (0, 1, 2)) -> dict[str, float]
     import ood_suite  # noqa: F401
     from ood_suite import catalog
     e = catalog.entry(env_id)
-    fetch = e.spec.family == "fetch"
-    steps = e.spec.agent_steps() if fetch else DMC_STEPS   # Fetch: a whole episode
+    fetch = e.task_info.family == "fetch"
+    steps = e.task_info.agent_steps() if fetch else DMC_STEPS   # Fetch: a whole episode
     out = {"state": 0.0, "reward": 0.0, "frame": 0.0}
     train = gym.make(e.train_id, obs_mode="state")
     shifted = gym.make(env_id, obs_mode="state")

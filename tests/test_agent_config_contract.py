@@ -6,7 +6,7 @@ import pytest
 
 import ood_suite  # noqa: F401  (registers the IDs)
 from ood_suite.evaluator.agent import job_config_keys
-from ood_suite.evaluator.protocols import JobSpec, resolve
+from ood_suite.evaluator.protocols import JobRequest, resolve
 
 REFERENCE = ("random", "dreamerv3", "oracle", "dreamerv3-rnd", "dreamerv3-icm",
              "dreamerv3-p2e", "dreamsac")
@@ -23,7 +23,7 @@ def spaces():
 @pytest.mark.parametrize("agent", REFERENCE)
 def test_reference_agents_take_a_target_severity_override(agent, spaces):
     # the README's severity sweep: --set 'target_env_kwargs={"gravity_scale": 1.25}'
-    job = resolve(JobSpec(agent, ENV, "oracle" if agent == "oracle" else "zeroshot-a",
+    job = resolve(JobRequest(agent, ENV, "oracle" if agent == "oracle" else "zeroshot-a",
                           "smoke", 0, (("target_env_kwargs", {"gravity_scale": 1.25}),)))
     assert job.config["target_env_kwargs"] == {"gravity_scale": 1.25}
     from ood_suite.evaluator import registry
@@ -41,7 +41,7 @@ def test_the_budgets_learning_rates_and_clip_reach_every_reference_agent(agent, 
     # the cpu budget's rates differ from the agents' own defaults (Table 7's); the agent's
     # default_config used to override them silently
     from ood_suite.evaluator import budgets, registry
-    job = resolve(JobSpec(agent, ENV, "oracle" if agent == "oracle" else "zeroshot-a",
+    job = resolve(JobRequest(agent, ENV, "oracle" if agent == "oracle" else "zeroshot-a",
                           "cpu", 0, ()))
     want = {k: budgets.BUDGETS["cpu"][k] for k in budgets.AGENT_FIELDS}
     assert {k: job.config[k] for k in want} == want

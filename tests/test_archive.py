@@ -8,7 +8,7 @@ import sys
 import pytest
 
 from ood_suite.evaluator import archive as A
-from ood_suite.evaluator.protocols import JobSpec, resolve
+from ood_suite.evaluator.protocols import JobRequest, resolve
 from ood_suite.evaluator.store import ResultsStore
 from test_evaluator_helpers import ENV_A, ENV_B, cli_env, tiny, tiny_cli
 
@@ -17,7 +17,7 @@ def store_with(path, results, command="ood-eval run --agent random"):
     """A store holding done jobs: results = {(env, seed): return_mean}."""
     db = ResultsStore(str(path), command=command)
     for (env, seed), ret in results.items():
-        job = resolve(JobSpec("random", env, "zeroshot-a", "smoke", seed, tiny()))
+        job = resolve(JobRequest("random", env, "zeroshot-a", "smoke", seed, tiny()))
         db.mark_running(job.key, job.to_dict(), job_dir="/somewhere/local/jobs/x")
         db.mark_done(job.key, {"metrics": {"return_mean": ret, "episodes": 2,
                                            "returns": [ret, ret]},
@@ -27,7 +27,7 @@ def store_with(path, results, command="ood-eval run --agent random"):
 
 def test_export_keeps_done_jobs_without_machine_fields_and_with_their_command(tmp_path):
     db = store_with(tmp_path / "a.sqlite", {(ENV_A, 0): 1.5, (ENV_B, 0): 2.5})
-    job = resolve(JobSpec("random", ENV_A, "zeroshot-a", "smoke", 7, tiny()))
+    job = resolve(JobRequest("random", ENV_A, "zeroshot-a", "smoke", 7, tiny()))
     db.mark_running(job.key, job.to_dict())          # running: not archived
     rep = A.export(db.rows(), str(tmp_path / "results"))
     assert (rep.added, rep.unchanged, rep.conflicts) == (2, 0, [])
@@ -77,7 +77,7 @@ def test_an_archived_row_fills_a_failed_or_running_job_but_never_a_done_one(tmp_
     arch = str(tmp_path / "results")
     A.export(store_with(tmp_path / "a.sqlite", {(ENV_A, 0): 1.0}).rows(), arch)
     db = ResultsStore(str(tmp_path / "b.sqlite"))
-    job = resolve(JobSpec("random", ENV_A, "zeroshot-a", "smoke", 0, tiny()))
+    job = resolve(JobRequest("random", ENV_A, "zeroshot-a", "smoke", 0, tiny()))
     db.mark_running(job.key, job.to_dict())
     db.mark_failed(job.key, "killed")
     assert A.import_into(db, arch)[0] == 1
@@ -137,7 +137,7 @@ def test_archived_rows_are_portable_strict_json(tmp_path):
     db = store_with(tmp_path / "a.sqlite", {(ENV_A, 0): 1.0},
                     command="ood-eval run --agent random --results /home/me/r.sqlite "
                             "--runs-dir=/scratch/runs --seeds 0")
-    job = resolve(JobSpec("random", ENV_B, "zeroshot-a", "smoke", 0, tiny()))
+    job = resolve(JobRequest("random", ENV_B, "zeroshot-a", "smoke", 0, tiny()))
     db.mark_running(job.key, job.to_dict())
     db.mark_done(job.key, {"metrics": {"return_mean": 2.0},
                            "phases": [{"phase": "pretrain", "loss": float("nan")}]})
@@ -150,7 +150,7 @@ def test_archived_rows_are_portable_strict_json(tmp_path):
     # the store still holds its NaN: the same result, not a conflict
     assert A.export(db.rows(), str(tmp_path / "results")).conflicts == []
     # a setting naming this machine's file is refused, not archived
-    job = resolve(JobSpec("random", ENV_A, "zeroshot-a", "smoke", 3,
+    job = resolve(JobRequest("random", ENV_A, "zeroshot-a", "smoke", 3,
                           tiny(env_kwargs={"asset": "/home/me/x.xml"})))
     db.mark_running(job.key, job.to_dict())
     db.mark_done(job.key, {"metrics": {"return_mean": 1.0}, "phases": []})
@@ -171,7 +171,7 @@ def test_a_row_written_under_an_older_key_rule_is_found_under_the_current_key(tm
     A.export(store_with(tmp_path / "a.sqlite", {(ENV_A, 0): 1.5}).rows(), str(arch))
     [path] = list(arch.rglob("*.jsonl"))
     row = json.loads(path.read_text())
-    job = resolve(JobSpec("random", ENV_A, "zeroshot-a", "smoke", 0, tiny()))
+    job = resolve(JobRequest("random", ENV_A, "zeroshot-a", "smoke", 0, tiny()))
     assert row["config_hash"] == job.config_hash
     row["config_hash"] = row["config"]["config_hash"] = "0" * 16
     path.write_text(json.dumps(row) + "\n")

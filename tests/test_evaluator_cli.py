@@ -16,7 +16,7 @@ import pytest
 
 import ood_suite
 from ood_suite.evaluator import cli
-from ood_suite.evaluator.protocols import JobSpec, resolve
+from ood_suite.evaluator.protocols import JobRequest, resolve
 from ood_suite.evaluator.runner import RunOptions, run_job
 from test_evaluator_helpers import ENV_A, ENV_B, cli_env, comparable, tiny, tiny_cli
 
@@ -173,7 +173,7 @@ def test_sigkill_mid_grid_then_rerun_finishes_every_job_exactly_once(tmp_path):
     assert killed["attempts"] == 2 and "resuming from ckpt-" in p.stderr
     assert any(ph.get("resumed_at") for ph in killed["phases"])
     # and its result is the one of an uninterrupted run
-    job = resolve(JobSpec("random", ENV_A, "zeroshot-a", "smoke", victim["seed"],
+    job = resolve(JobRequest("random", ENV_A, "zeroshot-a", "smoke", victim["seed"],
                           tiny(**slow)))
     assert job.config_hash == killed["config_hash"]
     ref = run_job(job, RunOptions(runs_dir=str(tmp_path / "ref"), tensorboard=False,
@@ -293,13 +293,13 @@ def test_help_lists_the_exit_codes(argv, capsys, tmp_path, monkeypatch):
 def test_suite_expands_into_a_grid():
     a = cli._parser().parse_args(["run", "--agent", "random", "--suite", "ci"])
     jobs = cli.build_grid(a)
-    assert [(j.spec.env_id, j.spec.seed) for j in jobs] == [
+    assert [(j.request.env_id, j.request.seed) for j in jobs] == [
         (e, s) for e in ("OOD/ReacherHard-Train-v0", "OOD/ReacherHard-UnseenView-v0")
         for s in (0, 1)]
     a = cli._parser().parse_args(["run", "--agent", "random", "--suite", "reacherhard",
                                   "--seeds", "5", "--protocol", "oracle", "fewshot"])
     jobs = cli.build_grid(a)
-    assert {j.spec.seed for j in jobs} == {5} and {j.protocol for j in jobs} == {"oracle",
+    assert {j.request.seed for j in jobs} == {5} and {j.protocol for j in jobs} == {"oracle",
                                                                                  "fewshot-b"}
     assert len(jobs) == 2 * len(ood_suite.env_ids(task="ReacherHard"))
 

@@ -5,21 +5,21 @@ from pathlib import Path
 
 import pytest
 
-from ood_suite.evaluator.protocols import ConfigError, JobSpec, resolve
+from ood_suite.evaluator.protocols import ConfigError, JobRequest, resolve
 from ood_suite.evaluator.runner import Interrupted, RunOptions, env_kwargs_for, run_job
 from test_evaluator_helpers import ENV_A, ENV_B, tiny
 
 
 def _job(env=ENV_B, protocol="fewshot-b", **more):
-    return resolve(JobSpec("random", env, protocol, "smoke", 3, tiny(**more)))
+    return resolve(JobRequest("random", env, protocol, "smoke", 3, tiny(**more)))
 
 
 def test_target_env_kwargs_reach_the_target_env_only():
     job = _job(env_kwargs={"size": 32}, target_env_kwargs={"gravity_scale": 1.25})
     train, target = (s.env_id for s in job.stages[:2])
     assert train == ENV_A and target == ENV_B
-    on_train = env_kwargs_for(train, job.config, job.spec.env_id)
-    on_target = env_kwargs_for(target, job.config, job.spec.env_id)
+    on_train = env_kwargs_for(train, job.config, job.request.env_id)
+    on_target = env_kwargs_for(target, job.config, job.request.env_id)
     assert on_train["size"] == 32 and "gravity_scale" not in on_train
     assert on_target["size"] == 32 and on_target["gravity_scale"] == 1.25
 
@@ -34,11 +34,11 @@ def test_target_env_kwargs_leave_other_jobs_keys_unchanged():
 
 def test_both_spellings_of_a_suite_env_are_one_job():
     bare, prefixed = _job(), _job(env=f"ood_suite:{ENV_B}")
-    assert prefixed.spec.env_id == ENV_B and prefixed.key == bare.key
+    assert prefixed.request.env_id == ENV_B and prefixed.key == bare.key
     assert prefixed.dirname == bare.dirname
     # another module's prefix stays: the job must import that module to make the env
     other = _job(env=f"ood_suite.envs:{ENV_B}", protocol="evaluate")
-    assert other.spec.env_id == f"ood_suite.envs:{ENV_B}" and other.key != bare.key
+    assert other.request.env_id == f"ood_suite.envs:{ENV_B}" and other.key != bare.key
 
 
 def _tensorboard_steps(job_dir: str) -> dict[str, list[int]]:

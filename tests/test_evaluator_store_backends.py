@@ -8,7 +8,7 @@ import math
 import pytest
 
 from ood_suite.evaluator import backends, cli, driver
-from ood_suite.evaluator.protocols import JobSpec, resolve
+from ood_suite.evaluator.protocols import JobRequest, resolve
 from ood_suite.evaluator.store import ResultsStore, aggregate
 from test_evaluator_helpers import ENV_A, ENV_B, tiny
 
@@ -156,7 +156,7 @@ def test_every_backend_is_a_backend_the_driver_can_use_without_probing():
 
 
 def test_a_crashed_ray_worker_is_retried_and_tasks_ask_for_num_envs_cpus(tmp_path):
-    jobs = [resolve(JobSpec("random", ENV_A, "zeroshot", "smoke", seed, tiny(num_envs=n)))
+    jobs = [resolve(JobRequest("random", ENV_A, "zeroshot", "smoke", seed, tiny(num_envs=n)))
             for seed, n in ((0, 3), (1, 8))]
     store = ResultsStore(str(tmp_path / "r.sqlite"))
     backend = _ray_backend(WorkerCrashedError("died"))
@@ -208,7 +208,7 @@ def test_bad_env_kwargs_are_exit_code_2_before_any_job(kwargs, needle, tmp_path,
 
 def test_target_env_kwargs_are_checked_on_the_target_env_only():
     def job(env_kwargs, target_env_kwargs):
-        j = resolve(JobSpec("random", ENV_B, "fewshot-b", "smoke", 0,
+        j = resolve(JobRequest("random", ENV_B, "fewshot-b", "smoke", 0,
                             tiny(env_kwargs=env_kwargs)))
         # set in the config directly, however --set comes to spell it
         return dataclasses.replace(j, config={**j.config,

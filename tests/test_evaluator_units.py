@@ -15,7 +15,7 @@ import ood_suite
 from ood_suite.evaluator import budgets, protocols
 from ood_suite.evaluator.agent import ADAPT_A, ADAPT_B, EVALUATE, PRETRAIN, SCRATCH, Agent
 from ood_suite.evaluator.checkpoint import CheckpointError, Checkpoints, verify
-from ood_suite.evaluator.protocols import ConfigError, JobSpec, hashed_config, resolve
+from ood_suite.evaluator.protocols import ConfigError, JobRequest, hashed_config, resolve
 from ood_suite.evaluator.replay import SequenceReplay
 from ood_suite.evaluator.runner import Interrupted, RunOptions, run_job
 from ood_suite.evaluator.store import ResultsStore, StoreError
@@ -87,16 +87,16 @@ def test_protocol_stages_use_the_catalog_train_env():
 
 
 def test_config_hash_covers_results_not_runtime_fields():
-    base = resolve(JobSpec("random", ENV_A, "zeroshot", "smoke", 0))
+    base = resolve(JobRequest("random", ENV_A, "zeroshot", "smoke", 0))
     assert base.protocol == "zeroshot-a"
-    same = resolve(JobSpec("random", ENV_A, "zeroshot-a", "smoke", 0,
+    same = resolve(JobRequest("random", ENV_A, "zeroshot-a", "smoke", 0,
                            (("checkpoint_every", 7), ("log_every", 3))))
     assert same.key == base.key
-    other = resolve(JobSpec("random", ENV_A, "zeroshot-a", "smoke", 0, (("batch_size", 3),)))
+    other = resolve(JobRequest("random", ENV_A, "zeroshot-a", "smoke", 0, (("batch_size", 3),)))
     assert other.config_hash != base.config_hash
     assert len(set(base.key) | set(other.key)) > len(base.key)
     with pytest.raises(ConfigError, match="unknown setting"):
-        resolve(JobSpec("random", ENV_A, "zeroshot", "smoke", 0, (("bach_size", 3),)))
+        resolve(JobRequest("random", ENV_A, "zeroshot", "smoke", 0, (("bach_size", 3),)))
 
 
 def test_agents_may_not_change_the_protocol_fields():
@@ -184,7 +184,7 @@ def test_checkpoint_is_verified_and_damage_falls_back(tmp_path):
 
 # -- the runner ---------------------------------------------------------------------------------
 def _job(env=ENV_B, protocol="fewshot-b", seed=3, agent="random", **more):
-    return resolve(JobSpec(agent, env, protocol, "smoke", seed, tiny(**more)))
+    return resolve(JobRequest(agent, env, protocol, "smoke", seed, tiny(**more)))
 
 
 def _opts(tmp, **kw):
@@ -329,7 +329,7 @@ def test_progress_episode_length_comes_from_the_catalog():
 
 
 def test_non_suite_env_ids_work(tmp_path):
-    job = resolve(JobSpec("random", "Pendulum-v1", "zeroshot", "smoke", 0,
+    job = resolve(JobRequest("random", "Pendulum-v1", "zeroshot", "smoke", 0,
                           tiny(obs_mode="pixels", episode_steps=30)))
     res = run_job(job, _opts(tmp_path))
     assert res["phases"][0]["env"] == "Pendulum-v1" and res["metrics"]["return_mean"] < 0
@@ -406,7 +406,7 @@ def test_corrupt_results_file_is_a_clear_error_and_left_alone(tmp_path, damage):
 def test_a_job_key_moves_with_the_stages_it_runs_not_with_the_others():
     # resizing the budget's pretraining must not strand the oracle's or random's results
     def key(protocol, *over):
-        return resolve(JobSpec("random", ENV_A, protocol, "smoke", 0, tuple(over))).config_hash
+        return resolve(JobRequest("random", ENV_A, protocol, "smoke", 0, tuple(over))).config_hash
     resized = (("pretrain_steps", 2000), ("adapt_steps", 700))
     assert key("oracle", *resized) == key("oracle")
     assert key("evaluate", *resized, ("scratch_steps", 9)) == key("evaluate")
@@ -428,13 +428,13 @@ def test_config_hash_ignores_new_defaults_and_where_a_job_runs():
         def default_config(cls, budget):
             return {"width": 8, "device": "auto", "precision": "fp32"}
 
-    spec = JobSpec("random", ENV_A, "zeroshot-a", "smoke", 0)
-    base = resolve(spec, Plain)
-    assert resolve(spec, Grown).config_hash == base.config_hash
-    moved = dataclasses.replace(spec, overrides=(("device", "cuda:1"),))
+    request = JobRequest("random", ENV_A, "zeroshot-a", "smoke", 0)
+    base = resolve(request, Plain)
+    assert resolve(request, Grown).config_hash == base.config_hash
+    moved = dataclasses.replace(request, overrides=(("device", "cuda:1"),))
     assert resolve(moved, Plain).config_hash == base.config_hash
     for changed in ((("width", 16),), (("batch_size", 3),)):
-        assert resolve(dataclasses.replace(spec, overrides=changed), Plain).config_hash \
+        assert resolve(dataclasses.replace(request, overrides=changed), Plain).config_hash \
             != base.config_hash
     # the budget's numbers are always part of the key, even where the agent sets them
     assert "batch_size" in hashed_config(base.config, base.config)

@@ -25,7 +25,7 @@ from agents.dreamer.discipline import DeviceDiscipline
 from agents.dreamer.runtime import resolve_device
 from agents.dreamsac.agent import DreamSAC
 from ood_suite.evaluator.agent import ADAPT_A, ADAPT_B, PRETRAIN, SCRATCH
-from ood_suite.evaluator.protocols import JobSpec, resolve
+from ood_suite.evaluator.protocols import JobRequest, resolve
 
 from test_dreamer import ACT, OBS, synthetic_batch
 
@@ -71,13 +71,13 @@ def test_job_keys_do_not_depend_on_the_device_or_a_default_precision():
     for name in _reference()["config_hashes"]:
         agent, budget = name.split("/")
         protocol = "oracle" if agent == "oracle" else "zeroshot-b"
-        base = resolve(JobSpec(agent, "CartpoleSwingup-v0", protocol, budget, 0)).config_hash
+        base = resolve(JobRequest(agent, "CartpoleSwingup-v0", protocol, budget, 0)).config_hash
         for over in [(("device", "cuda:1"),), (("device", "cpu"),), (("precision", "fp32"),)]:
-            job = resolve(JobSpec(agent, "CartpoleSwingup-v0", protocol, budget, 0, over))
+            job = resolve(JobRequest(agent, "CartpoleSwingup-v0", protocol, budget, 0, over))
             assert job.config_hash == base, (name, over)
-    bf16 = resolve(JobSpec("dreamerv3", "CartpoleSwingup-v0", "zeroshot-b", "smoke", 0,
+    bf16 = resolve(JobRequest("dreamerv3", "CartpoleSwingup-v0", "zeroshot-b", "smoke", 0,
                            (("precision", "bf16"),)))
-    plain = resolve(JobSpec("dreamerv3", "CartpoleSwingup-v0", "zeroshot-b", "smoke", 0))
+    plain = resolve(JobRequest("dreamerv3", "CartpoleSwingup-v0", "zeroshot-b", "smoke", 0))
     assert bf16.config_hash != plain.config_hash          # a precision changes results
 
 
@@ -189,7 +189,7 @@ def test_a_checkpoint_is_data_never_code(tmp_path, monkeypatch):
 # --- GPUs in the backends -------------------------------------------------------------
 def _probe_jobs(seeds):
     from test_evaluator_helpers import ENV_A, tiny
-    return [resolve(JobSpec("gpu_probe_agent:GpuProbeAgent", ENV_A, "zeroshot", "smoke", s,
+    return [resolve(JobRequest("gpu_probe_agent:GpuProbeAgent", ENV_A, "zeroshot", "smoke", s,
                             tiny(pretrain_steps=40, adapt_steps=40, eval_episodes=1)))
             for s in seeds]
 

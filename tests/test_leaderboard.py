@@ -144,9 +144,9 @@ def fixture(tmp_path_factory):
                     store.mark_running(job.key, job.to_dict())
                     store.mark_failed(job.key, "Traceback ...\nRuntimeError: boom")
                     continue
-                fetch = "Fetch" in job.spec.env_id
-                agent, seed = job.spec.agent, job.spec.seed
-                _done(store, job, OFFSET.get(agent, 0.0) + PROTO_OFFSET.get(job.spec.protocol, 0.0)
+                fetch = "Fetch" in job.request.env_id
+                agent, seed = job.request.agent, job.request.seed
+                _done(store, job, OFFSET.get(agent, 0.0) + PROTO_OFFSET.get(job.request.protocol, 0.0)
                       + 100.0 + 100.0 * seed,
                       _fetch_success(agent, seed) if fetch else None)
     # measurement rows (Tables 10 and 11), through the measurement store's API

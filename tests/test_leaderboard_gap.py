@@ -36,13 +36,13 @@ def ctx(tmp_path_factory):
     for rc in grid.resolve_cells(gap.cells(c), "cpu", SEEDS):
         assert rc.reason is None, rc.reason
         for job in rc.jobs:
-            agent = job.spec.agent
+            agent = job.request.agent
             if agent == "dreamsac" or (agent == "dreamerv3-rnd"
                                        and rc.protocol == "fewshot-b") \
                     or store.get(job.key) is not None:
                 continue                                   # left missing on purpose
-            ret = train_score(agent, job.spec.seed)
-            if not job.spec.env_id.endswith("-Train-v0"):
+            ret = train_score(agent, job.request.seed)
+            if not job.request.env_id.endswith("-Train-v0"):
                 ret *= KEEPS[agent]
             store.mark_running(job.key, job.to_dict())
             store.mark_done(job.key, {"metrics": {"return_mean": ret, "episodes": 10},
@@ -53,7 +53,7 @@ def ctx(tmp_path_factory):
 
 def test_random_and_the_oracle_run_one_seed_the_learners_all(ctx):
     rs = grid.resolve_cells(gap.cells(ctx), "cpu", SEEDS)
-    seeds = {(r.cell.col, r.cell.env): [j.spec.seed for j in r.jobs] for r in rs}
+    seeds = {(r.cell.col, r.cell.env): [j.request.seed for j in r.jobs] for r in rs}
     env = "OOD/WalkerWalk-UnseenView-v0"
     assert seeds[("Random", env)] == [0] and seeds[("Oracle", env)] == [0]
     assert seeds[("DreamSAC Opt B", env)] == [0, 1]

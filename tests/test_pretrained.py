@@ -21,7 +21,7 @@ from agents.dreamer.weights import (FORMAT_VERSION, WeightsError, export_policy,
 from ood_suite.evaluator import budgets, protocols
 from ood_suite.evaluator.agent import EVAL, EVALUATE, SCRATCH
 from ood_suite.evaluator.cli import main as cli_main
-from ood_suite.evaluator.protocols import JobSpec, resolve
+from ood_suite.evaluator.protocols import JobRequest, resolve
 from ood_suite.evaluator.runner import RunOptions, run_job
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -116,7 +116,7 @@ def _job_dir(tmp_path: Path, agent: DreamerV3, steps=(6, 12)) -> Path:
     Checkpoints writer, mid-stage checkpoints listing replay files the job has deleted);
     the slow test below checks the same on a real job."""
     from ood_suite.evaluator.checkpoint import Checkpoints
-    job = resolve(JobSpec("oracle", "OOD/WalkerWalk-Train-v0", "oracle", "smoke", 1))
+    job = resolve(JobRequest("oracle", "OOD/WalkerWalk-Train-v0", "oracle", "smoke", 1))
     d = tmp_path / "job"
     d.mkdir()
     (d / "job.json").write_text(json.dumps(job.to_dict(), default=str))
@@ -161,7 +161,7 @@ def test_export_from_a_real_job_dir(tmp_path):
     over = (("preset", "tiny"), ("scratch_steps", 12), ("episode_steps", 6),
             ("eval_episodes", 1), ("prefill", 6), ("batch_size", 2), ("seq_len", 4),
             ("train_ratio", 2), ("checkpoint_every", 6), ("num_envs", 1))
-    job = resolve(JobSpec("agents.dreamer.agent:Oracle", "OOD/WalkerWalk-Train-v0", "oracle",
+    job = resolve(JobRequest("agents.dreamer.agent:Oracle", "OOD/WalkerWalk-Train-v0", "oracle",
                           "smoke", 1, over))
     result = run_job(job, RunOptions(runs_dir=str(tmp_path), tensorboard=False))
     out = str(tmp_path / "w.pt")
@@ -267,7 +267,7 @@ def test_evaluate_protocol_is_one_evaluation_stage():
 def test_pretrained_job_runs_with_no_learning_stage(weights, tmp_path):
     over = (("weights", weights[0]), ("eval_episodes", 2), ("episode_steps", 5),
             ("num_envs", 1))
-    job = resolve(JobSpec(TARGET, "OOD/WalkerWalk-UnseenGravity-v0", "evaluate", "smoke", 0,
+    job = resolve(JobRequest(TARGET, "OOD/WalkerWalk-UnseenGravity-v0", "evaluate", "smoke", 0,
                           over))
     assert len(job.config["weights_sha256"]) == 64       # results key on the content
     result = run_job(job, RunOptions(runs_dir=str(tmp_path), tensorboard=False))
@@ -277,7 +277,7 @@ def test_pretrained_job_runs_with_no_learning_stage(weights, tmp_path):
     assert m["episodes"] == 2 and m["lengths"] == [5, 5]
     # other weights at the same path: another result key, and the planned job refuses them
     export_policy(_checkpoint(tmp_path, _trained_like(seed=5)), weights[0], **PROV)
-    again = resolve(JobSpec(TARGET, "OOD/WalkerWalk-UnseenGravity-v0", "evaluate", "smoke",
+    again = resolve(JobRequest(TARGET, "OOD/WalkerWalk-UnseenGravity-v0", "evaluate", "smoke",
                             0, over))
     assert again.config_hash != job.config_hash
     with pytest.raises(WeightsError, match="changed since the job was planned"):
@@ -287,7 +287,7 @@ def test_pretrained_job_runs_with_no_learning_stage(weights, tmp_path):
 def test_pretrained_never_learns_under_a_learning_protocol(weights, tmp_path):
     over = (("weights", weights[0]), ("eval_episodes", 1), ("episode_steps", 5),
             ("num_envs", 1), ("scratch_steps", 5), ("prefill", 0))
-    job = resolve(JobSpec(TARGET, "OOD/WalkerWalk-Train-v0", "oracle", "smoke", 0, over))
+    job = resolve(JobRequest(TARGET, "OOD/WalkerWalk-Train-v0", "oracle", "smoke", 0, over))
     result = run_job(job, RunOptions(runs_dir=str(tmp_path), tensorboard=False))
     assert [(p["phase"], p["updates"]) for p in result["phases"]] == [(SCRATCH, 0),
                                                                       (EVALUATE, 0)]

@@ -107,7 +107,7 @@ def test_the_context_is_read_only_and_shared_by_the_episodes_steps():
     mutable["split"] = "x"   # a copy is the user's own
 
 
-# ---- pickle and deepcopy: rebuilt from the spec, state restored, the same continuation ----
+# ---- pickle and deepcopy: rebuilt from its arguments, state restored, the same continuation ----
 @pytest.mark.parametrize("env_id", ["OOD/ReacherHard-UnseenGoal-v0", "OOD/WalkerWalk-UnseenDist-v0",
                                     "OOD/FetchPush-UnseenObject-v0", "OOD/FetchReach-Train-v0"])
 @pytest.mark.parametrize("how", ["pickle", "deepcopy"])

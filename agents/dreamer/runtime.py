@@ -19,17 +19,17 @@ __all__ = ["PRECISIONS", "resolve_device", "autocast", "full_precision"]
 PRECISIONS = ("fp32", "bf16")
 
 
-def resolve_device(spec: str | torch.device | None) -> torch.device:
+def resolve_device(device: str | torch.device | None) -> torch.device:
     """``"auto"``/None → cuda if available else cpu; anything else is checked, not guessed."""
-    if spec is None or str(spec) == "auto":
-        spec = "cuda" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(spec)
+    if device is None or str(device) == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    dev = torch.device(device)
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            raise RuntimeError(f"device={spec!r} but torch sees no CUDA device "
+            raise RuntimeError(f"device={device!r} but torch sees no CUDA device "
                                "(use device=auto or device=cpu)")
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise RuntimeError(f"device={spec!r} but only {torch.cuda.device_count()} CUDA "
+            raise RuntimeError(f"device={device!r} but only {torch.cuda.device_count()} CUDA "
                                "device(s) are visible")
         torch.set_float32_matmul_precision("high")   # TF32 matmuls (Ampere and later)
         torch.backends.cudnn.allow_tf32 = True

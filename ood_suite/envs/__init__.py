@@ -18,7 +18,7 @@ def make_env(env_id: str, **kwargs: Any):
         raise TypeError(f"{', '.join(fixed)} cannot be passed to {env_id}: the ID fixes them "
                         f"(make the ID you want, e.g. gym.make('OOD/WalkerWalk-Train-v0'))")
     e = catalog.entry(env_id)
-    if e.spec.family == "dmc":
+    if e.task_info.family == "dmc":
         from ood_suite.envs.dmc import DMCEnv
         return DMCEnv(e.task, e.variant, **kwargs)
     from ood_suite.envs.fetch import FetchEnv

@@ -39,8 +39,8 @@ class DMCEnv(OODEnv):
                          "render_fps": round(1.0 / (self._dm.control_timestep() * self.action_repeat))}
 
     def _build(self) -> None:
-        spec = catalog.TASKS[self.task]
-        self._dm = suite.load(spec.domain, spec.dm_task, task_kwargs={"random": 0})
+        info = catalog.TASKS[self.task]
+        self._dm = suite.load(info.domain, info.dm_task, task_kwargs={"random": 0})
         self._physics = self._dm.physics
         # the offscreen buffer (640x480 in the models) caps a frame; the render context is
         # made at the first render, so growing it here lets any size up to 1024 render
@@ -51,9 +51,9 @@ class DMCEnv(OODEnv):
         self._act_low = aspec.minimum.astype(np.float64)
         self._act_span = (aspec.maximum - aspec.minimum).astype(np.float64)
         self._act_map = list(zip(self._act_low.tolist(), self._act_span.tolist()))
-        self.camera_id = spec.camera
-        self._torso = (mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, spec.torso)
-                       if spec.torso else None)
+        self.camera_id = info.camera
+        self._torso = (mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, info.torso)
+                       if info.torso else None)
         # where each observation entry goes in the flat state vector (filled, not concatenated)
         self._obs_slices, start = [], 0
         for key, spec in self._dm.observation_spec().items():

@@ -218,13 +218,13 @@ class FetchEnv(OODEnv):
 
     def __init__(self, task: str, variant: str, *, action_repeat: int | None = None,
                  **kwargs: Any):
-        spec = catalog.TASKS[task]
-        if action_repeat not in (None, spec.action_repeat):
-            raise ValueError(f"action_repeat={action_repeat!r}; valid: {spec.action_repeat} "
+        info = catalog.TASKS[task]
+        if action_repeat not in (None, info.action_repeat):
+            raise ValueError(f"action_repeat={action_repeat!r}; valid: {info.action_repeat} "
                              f"(Fetch runs at its native {CONTROL_HZ} Hz control, "
-                             f"{spec.episode_steps} steps per episode)")
-        self.action_repeat = spec.action_repeat
-        self.episode_steps = spec.episode_steps
+                             f"{info.episode_steps} steps per episode)")
+        self.action_repeat = info.action_repeat
+        self.episode_steps = info.episode_steps
         self._init_kwargs = {"action_repeat": self.action_repeat}
         self._renderers: dict[int, mujoco.Renderer] = {}
         self._frame_cache: tuple[int, int, np.ndarray] | None = None

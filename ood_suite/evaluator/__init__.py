@@ -2,8 +2,8 @@
 
 Public API (lazily imported)::
 
-    from ood_suite.evaluator import Agent, JobSpec, resolve, run_job, RunOptions
-    job = resolve(JobSpec("random", "OOD/ReacherHard-UnseenView-v0", "zeroshot-a", "smoke", 0))
+    from ood_suite.evaluator import Agent, JobRequest, resolve, run_job, RunOptions
+    job = resolve(JobRequest("random", "OOD/ReacherHard-UnseenView-v0", "zeroshot-a", "smoke", 0))
     result = run_job(job, RunOptions(runs_dir="runs"))     # metrics, phases, timings
 
 The command line is ``ood-eval`` (:mod:`ood_suite.evaluator.cli`).
@@ -18,7 +18,7 @@ from ood_suite.evaluator.agent import (ADAPT_A, ADAPT_B, EVAL, EVALUATE, EXPLORE
 
 _LAZY = {
     "BUDGETS": "budgets", "budget": "budgets",
-    "PROTOCOLS": "protocols", "JobSpec": "protocols", "Job": "protocols",
+    "PROTOCOLS": "protocols", "JobRequest": "protocols", "Job": "protocols",
     "resolve": "protocols", "Stage": "protocols",
     "run_job": "runner", "RunOptions": "runner",
     "ResultsStore": "store", "StoreError": "store",

@@ -188,7 +188,7 @@ def check_env_kwargs(jobs: list) -> None:
     seen = set()
     for job in jobs:
         for env_id in dict.fromkeys(s.env_id for s in job.stages):
-            kwargs = env_kwargs_for(env_id, job.config, job.spec.env_id)   # as the runner
+            kwargs = env_kwargs_for(env_id, job.config, job.request.env_id)   # as the runner
             user = {k: v for k, v in kwargs.items() if k != "obs_mode"}
             if not user:    # only obs_mode, which resolve_config checked
                 continue
@@ -355,9 +355,9 @@ def build_grid(a: argparse.Namespace) -> list:
             for env_id in envs:
                 for proto in protos:
                     for seed in seeds:
-                        spec = protocols.JobSpec(name, env_id, proto, a.budget, int(seed),
+                        request = protocols.JobRequest(name, env_id, proto, a.budget, int(seed),
                                                  overrides)
-                        jobs.append(protocols.resolve(spec, cls))
+                        jobs.append(protocols.resolve(request, cls))
     except protocols.ConfigError as e:
         raise UsageError(str(e)) from None
     check_env_kwargs(jobs)

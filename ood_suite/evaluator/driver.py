@@ -154,8 +154,8 @@ def run_grid(jobs: Iterable[Job], store, backend: "Backend", *, force: bool = Fa
                     retried[key] += 1
                     del running[key]
                     pending.appendleft(job)
-                    bar.write(f"ood-eval: {payload} — {job.spec.agent} {job.spec.env_id} "
-                              f"{job.protocol} seed {job.spec.seed}; starting it again from "
+                    bar.write(f"ood-eval: {payload} — {job.request.agent} {job.request.env_id} "
+                              f"{job.protocol} seed {job.request.seed}; starting it again from "
                               f"its last checkpoint (retry {retried[key]} of {retries})")
                 elif kind == "error":
                     store.mark_failed(job.key, str(payload))
@@ -163,8 +163,8 @@ def run_grid(jobs: Iterable[Job], store, backend: "Backend", *, force: bool = Fa
                     del running[key]
                     bar.finish(key, totals[key], failed=True)
                     last = str(payload).strip().splitlines()[-1] if payload else "?"
-                    bar.write(f"ood-eval: job failed: {job.spec.agent} {job.spec.env_id} "
-                              f"{job.protocol} seed {job.spec.seed}: {last}")
+                    bar.write(f"ood-eval: job failed: {job.request.agent} {job.request.env_id} "
+                              f"{job.protocol} seed {job.request.seed}: {last}")
             if STOP.reason is not None and not running:
                 break
     except BaseException:

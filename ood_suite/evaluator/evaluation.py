@@ -30,7 +30,7 @@ def run_evaluation(runner: "JobRunner", k: int, stage: Stage,
     n_eps = int(stage.steps)
     seeds = eval_seeds(catalog.bare_id(stage.env_id), n_eps)
     n = min(int(runner.cfg["num_envs"]), n_eps)
-    envs = make_vector_env(stage.env_id, n, runner.cfg, runner.job.spec.env_id)
+    envs = make_vector_env(stage.env_id, n, runner.cfg, runner.job.request.env_id)
     t0 = time.monotonic()
     try:
         agent = runner.ensure_agent(envs.single_observation_space, envs.single_action_space)

@@ -103,7 +103,7 @@ class LearningStage:
 
     def run(self) -> dict[str, Any]:
         self.envs = make_vector_env(self.stage.env_id, self.n, self.cfg,
-                                    self.runner.job.spec.env_id)
+                                    self.runner.job.request.env_id)
         try:
             self._begin()
             while self.st.env_steps < self.stage.steps:

@@ -225,7 +225,7 @@ def code_version(agent_cls: type) -> str:
 
 
 @dataclass(frozen=True)
-class JobSpec:
+class JobRequest:
     """What the user asks for; :func:`resolve` turns it into a :class:`Job`."""
     agent: str
     env_id: str
@@ -237,7 +237,7 @@ class JobSpec:
 
 @dataclass(frozen=True)
 class Job:
-    spec: JobSpec
+    request: JobRequest
     agent_target: str
     protocol: str
     config: Mapping[str, Any]
@@ -247,7 +247,7 @@ class Job:
 
     @property
     def key(self) -> tuple:
-        s = self.spec
+        s = self.request
         return (s.agent, s.env_id, self.protocol, s.budget, s.seed, self.code_version,
                 self.config_hash)
 
@@ -258,41 +258,41 @@ class Job:
     @property
     def dirname(self) -> str:
         safe = lambda t: re.sub(r"[^A-Za-z0-9_.-]+", "_", t)  # noqa: E731
-        s = self.spec
+        s = self.request
         return (f"{safe(s.agent)}/{safe(s.env_id)}/"
                 f"{self.protocol}-{s.budget}-s{s.seed}-{self.key_str[:12]}")
 
     def to_dict(self) -> dict[str, Any]:
-        return {"agent": self.spec.agent, "env": self.spec.env_id, "protocol": self.protocol,
-                "budget": self.spec.budget, "seed": self.spec.seed,
-                "overrides": [list(kv) for kv in self.spec.overrides],
+        return {"agent": self.request.agent, "env": self.request.env_id, "protocol": self.protocol,
+                "budget": self.request.budget, "seed": self.request.seed,
+                "overrides": [list(kv) for kv in self.request.overrides],
                 "agent_target": self.agent_target, "config": dict(self.config),
                 "stages": [s.as_dict() for s in self.stages],
                 "code_version": self.code_version, "config_hash": self.config_hash}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "Job":
-        spec = JobSpec(d["agent"], d["env"], d["protocol"], d["budget"], int(d["seed"]),
+        request = JobRequest(d["agent"], d["env"], d["protocol"], d["budget"], int(d["seed"]),
                        tuple((k, v) for k, v in d["overrides"]))
         stages = tuple(Stage(s["phase"], s["env"], int(s["steps"]), bool(s["rewarded"]))
                        for s in d["stages"])
-        return cls(spec, d["agent_target"], d["protocol"], dict(d["config"]), stages,
+        return cls(request, d["agent_target"], d["protocol"], dict(d["config"]), stages,
                    d["code_version"], d["config_hash"])
 
 
-def resolve(spec: JobSpec, agent_cls: type | None = None) -> Job:
-    """Resolve a spec: agent class, config, stages, code version and config hash."""
+def resolve(request: JobRequest, agent_cls: type | None = None) -> Job:
+    """Resolve a request: agent class, config, stages, code version and config hash."""
     from ood_suite.evaluator import registry
-    module, bare = catalog.split_module(spec.env_id)
+    module, bare = catalog.split_module(request.env_id)
     if module == "ood_suite":   # the same env as the bare ID: the same job
-        spec = dataclasses.replace(spec, env_id=bare)
-    target = registry.target_of(spec.agent)
+        request = dataclasses.replace(request, env_id=bare)
+    target = registry.target_of(request.agent)
     if agent_cls is None:
-        agent_cls = registry.load(spec.agent)
-    protocol = canonical_protocol(spec.protocol)
-    if not isinstance(spec.seed, int) or spec.seed < 0:
-        raise ConfigError(f"seed {spec.seed!r}: expected an integer >= 0")
-    config = resolve_config(agent_cls, spec.budget, spec.overrides)
-    stages = tuple(plan(protocol, spec.env_id, config))
-    chash = config_hash(agent_cls, spec.budget, config, [s.as_dict() for s in stages], target)
-    return Job(spec, target, protocol, config, stages, code_version(agent_cls), chash)
+        agent_cls = registry.load(request.agent)
+    protocol = canonical_protocol(request.protocol)
+    if not isinstance(request.seed, int) or request.seed < 0:
+        raise ConfigError(f"seed {request.seed!r}: expected an integer >= 0")
+    config = resolve_config(agent_cls, request.budget, request.overrides)
+    stages = tuple(plan(protocol, request.env_id, config))
+    chash = config_hash(agent_cls, request.budget, config, [s.as_dict() for s in stages], target)
+    return Job(request, target, protocol, config, stages, code_version(agent_cls), chash)

@@ -1,7 +1,7 @@
 """The runner of one job: ``run_job(job, options)`` runs its stages and returns its result.
 
 The result holds the metrics, per-phase summaries, timings and library versions. A job
-is a pure function of its spec: every env episode is reset with a seed derived from (job
+is a pure function of its request: every env episode is reset with a seed derived from (job
 seed, stage, env index, episode number), the replay sampler has its own seeded generator,
 evaluation uses ``ood_suite.eval_seeds(target, n)``, and the agent is seeded with the job
 seed.
@@ -107,7 +107,7 @@ class JobRunner:
         self.job = job
         self.opts = options
         self.cfg = dict(job.config)
-        self.seed = int(job.spec.seed)
+        self.seed = int(job.request.seed)
         self.dir = job_dir(options.runs_dir, job)
         self.agent_cls = registry.load(job.agent_target)
         self.checkpointable = bool(self.agent_cls.supports_checkpoints())
@@ -121,7 +121,7 @@ class JobRunner:
 
     # logging / progress
     def log(self, msg: str) -> None:
-        self.opts.log(f"[{self.job.spec.agent} {self.job.spec.env_id} {self.job.protocol} "
+        self.opts.log(f"[{self.job.request.agent} {self.job.request.env_id} {self.job.protocol} "
                       f"s{self.seed}] {msg}")
 
     def report_progress(self, done_steps: int, phase: str, force: bool = False) -> None:
@@ -165,7 +165,7 @@ class JobRunner:
         self.log(f"agent on {what}" + ("" if seen is None else f", CUDA_VISIBLE_DEVICES={seen!r}"))
 
     def _spaces_of(self, env_id: str):
-        env = make_stage_env(env_id, self.cfg, self.job.spec.env_id)
+        env = make_stage_env(env_id, self.cfg, self.job.request.env_id)
         try:
             return env.observation_space, env.action_space
         finally:

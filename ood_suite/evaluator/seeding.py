@@ -1,4 +1,4 @@
-"""Seeds derived from a job's seed, so that a job is a pure function of its spec."""
+"""Seeds derived from a job's seed, so that a job is a pure function of its request."""
 from __future__ import annotations
 
 import zlib

@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 from typing import Any, Mapping
 
-from ood_suite.evaluator.protocols import JobSpec, resolve
+from ood_suite.evaluator.protocols import JobRequest, resolve
 from ood_suite.evaluator.runner import Interrupted, RunOptions, run_job
 
 TINY: dict[str, Any] = {
@@ -41,7 +41,7 @@ def check_agent(agent: str, workdir: str | os.PathLike, env_id: str = "OOD/Cheet
     if "obs_mode" not in overrides:
         from ood_suite.evaluator import registry
         settings["obs_mode"] = getattr(registry.load(agent), "obs_mode", "state")
-    job = resolve(JobSpec(agent, env_id, protocol, "smoke", 0, tuple(settings.items())))
+    job = resolve(JobRequest(agent, env_id, protocol, "smoke", 0, tuple(settings.items())))
     workdir = os.fspath(workdir)
     quiet = lambda m: None  # noqa: E731
     ref = run_job(job, RunOptions(runs_dir=os.path.join(workdir, "straight"), tensorboard=False,

@@ -79,7 +79,7 @@ def episode_length_hint(env_id: str, config: Mapping[str, Any]) -> int:
     if config.get("episode_steps"):
         return int(config["episode_steps"])
     try:
-        task = catalog.entry(env_id).spec
+        task = catalog.entry(env_id).task_info
     except KeyError:
         task = None
     try:
