@@ -58,7 +58,7 @@ def main() -> None:
     summary = {name: {"wall_ms": 1e3 * statistics.median(w for w, _ in rs),
                       "cpu_ms": 1e3 * statistics.median(c for _, c in rs)}
                for name, rs in runs.items()}
-    (a, sa), (b, sb) = summary.items()
+    sa, sb = summary.values()
     summary["ratio_wall"] = sa["wall_ms"] / sb["wall_ms"]
     summary["ratio_cpu"] = sa["cpu_ms"] / sb["cpu_ms"]
     for name, s in summary.items():

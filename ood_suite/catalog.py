@@ -152,12 +152,9 @@ SHIFT_KWARGS: dict[str, ShiftKwarg] = {k.name: k for k in (
                "Train configuration); `elevation` cannot be passed with `\"paper\"`"),
 )}
 
-# Views of SHIFT_KWARGS (read-only; edit the table): the Train value and the valid
-# interval of each kwarg.
+# A view of SHIFT_KWARGS (read-only; edit the table): the Train value of each kwarg.
 TRAIN_DEFAULTS: Mapping[str, Any] = MappingProxyType(
     {k: r.train for k, r in SHIFT_KWARGS.items()})
-KWARG_RANGES: Mapping[str, tuple[float, float]] = MappingProxyType(
-    {k: r.valid for k, r in SHIFT_KWARGS.items() if r.kind != "choice"})
 
 _NO_CONTACT = "nothing touches anything: contact friction never acts"
 _DIST_FIELDS = ("body_mass, body_inertia of the torso; mj_setConst; dof_damping (all dofs); "

@@ -11,6 +11,7 @@ from __future__ import annotations
 import atexit
 import math
 import os
+import pathlib
 import weakref
 from typing import Any
 
@@ -42,9 +43,10 @@ def _rearm_exit_hook() -> None:
 # child does not inherit; its first render then waits for them forever. With
 # LP_NUM_THREADS=0 (``import ood_suite`` sets it unless the user did) llvmpipe rasterises on
 # the calling thread and a forked child renders like any process, for the same CPU time
-# per step (a lone env with a spare core loses up to 1.24x wall: bench/render_threads.py). Any other GL (a GPU driver, llvmpipe with threads) is not
-# known to survive a fork: a child forked after it refuses to render with a clear error
-# instead of hanging. spawn / forkserver children start clean either way.
+# per step (a lone env with a spare core loses up to 1.24x wall: bench/render_threads.py).
+# Any other GL (a GPU driver, llvmpipe with threads) is not known to survive a fork: a
+# child forked after it refuses to render with a clear error instead of hanging. spawn /
+# forkserver children start clean either way.
 _GL_FORK_SAFE: bool | None = None  # None before the first context; then: survives a fork?
 _FORKED_AFTER_GL = False           # this is a child forked after a GL that does not
 
@@ -63,7 +65,7 @@ def _gl_survives_fork() -> bool:
     try:
         from OpenGL import GL
         renderer = GL.glGetString(GL.GL_RENDERER) or b""
-        threads = [open(f"/proc/self/task/{t}/comm").read()
+        threads = [pathlib.Path(f"/proc/self/task/{t}/comm").read_text()
                    for t in os.listdir("/proc/self/task")]
     except Exception:           # no current context, no PyOpenGL, no /proc: not known safe
         return False
