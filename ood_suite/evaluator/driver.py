@@ -107,76 +107,111 @@ def run_grid(jobs: Iterable[Job], store, backend: "Backend", *, force: bool = Fa
     it would only repeat. On Ray the same holds: tasks have ``max_retries=0`` and a dead
     worker or node (``WorkerCrashedError``, ``NodeDiedError``, Ray's OOM killer) is
     reported as ``WORKER_DIED`` (see :func:`.backends.ray_task_error`) and retried here."""
-    jobs = list(jobs)
-    out: dict[str, list[Job]] = {"done": [], "skipped": [], "failed": []}
-    todo = []
-    seen = set()
-    for job in jobs:
-        if job.key in seen:
-            continue
-        seen.add(job.key)
-        row = store.get(job.key)
-        if row is not None and row["status"] == "done" and not force:
-            out["skipped"].append(job)
-        else:
-            todo.append(job)
-    totals = {j.key_str: estimate_total_steps(j) for j in todo}
-    bar = ProgressBar(sum(totals.values()), len(todo), progress)
-    backend.report_progress_to(bar.update)
-    pending = collections.deque(todo)
-    running: dict[str, Job] = {}
-    retried: collections.Counter = collections.Counter()
+    return _GridRun(store, backend, runs_dir, retries).run(list(jobs), force, progress)
 
-    def on_stop(reason: str) -> None:
-        # no new job; the running ones checkpoint and stop (inline: this process's STOP)
-        backend.stop()
-    previous = install_stop_signal(on_stop)
-    try:
-        while pending or running:
-            while pending and len(running) < backend.capacity and STOP.reason is None:
-                job = pending.popleft()
-                store.mark_running(job.key, job.to_dict(), job_dir(runs_dir, job))
-                backend.submit(job.key_str, job.to_dict())
-                running[job.key_str] = job
-            for kind, key, payload in backend.poll(0.5):
-                job = running.get(key)
-                if job is None:
-                    continue
-                if kind == "progress":
-                    bar.update(key, payload)
-                elif kind == "result":
-                    store.mark_done(job.key, payload)
-                    out["done"].append(job)
-                    del running[key]
-                    bar.finish(key, totals[key], failed=False)
-                elif (kind == "error" and str(payload).startswith(WORKER_DIED)
-                        and retried[key] < retries and STOP.reason is None):
-                    retried[key] += 1
-                    del running[key]
-                    pending.appendleft(job)
-                    bar.write(f"ood-eval: {payload} — {job.request.agent} {job.request.env_id} "
-                              f"{job.protocol} seed {job.request.seed}; starting it again from "
-                              f"its last checkpoint (retry {retried[key]} of {retries})")
-                elif kind == "error":
-                    store.mark_failed(job.key, str(payload))
-                    out["failed"].append(job)
-                    del running[key]
-                    bar.finish(key, totals[key], failed=True)
-                    last = str(payload).strip().splitlines()[-1] if payload else "?"
-                    bar.write(f"ood-eval: job failed: {job.request.agent} {job.request.env_id} "
-                              f"{job.protocol} seed {job.request.seed}: {last}")
-            if STOP.reason is not None and not running:
-                break
-    except BaseException:
-        backend.shutdown(abort=True)
-        bar.close()
-        raise
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
-        out["stop_reason"] = STOP.reason
-        STOP.clear()
-    backend.shutdown()
-    bar.close()
-    out["not_started"] = list(pending) if out["stop_reason"] else []
-    return out
+
+class _GridRun:
+    """One call of :func:`run_grid`, as named steps: sort out the jobs already done, then
+    loop — submit while the backend has room, handle each event (progress, a result, a
+    worker that died, a failure) — until the grid is through or a stop was asked for."""
+
+    def __init__(self, store, backend: "Backend", runs_dir: str, retries: int):
+        self.store, self.backend = store, backend
+        self.runs_dir, self.retries = runs_dir, retries
+        self.out: dict[str, list[Job]] = {"done": [], "skipped": [], "failed": []}
+        self.pending: collections.deque[Job] = collections.deque()
+        self.running: dict[str, Job] = {}
+        self.retried: collections.Counter = collections.Counter()
+        self.totals: dict[str, int] = {}
+        self.bar: ProgressBar | None = None
+
+    def run(self, jobs: list[Job], force: bool, progress: bool) -> dict[str, list[Job]]:
+        self.pending.extend(self._not_done(jobs, force))
+        self.totals = {j.key_str: estimate_total_steps(j) for j in self.pending}
+        self.bar = ProgressBar(sum(self.totals.values()), len(self.pending), progress)
+        self.backend.report_progress_to(self.bar.update)
+        # on SIGTERM: no new job; the running ones checkpoint and stop
+        previous = install_stop_signal(lambda reason: self.backend.stop())
+        try:
+            while self.pending or self.running:
+                self._submit_while_room()
+                for kind, key, payload in self.backend.poll(0.5):
+                    if key in self.running:
+                        self._handle(kind, key, payload)
+                if STOP.reason is not None and not self.running:
+                    break
+        except BaseException:
+            self.backend.shutdown(abort=True)
+            self.bar.close()
+            raise
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
+            self.out["stop_reason"] = STOP.reason
+            STOP.clear()
+        self.backend.shutdown()
+        self.bar.close()
+        self.out["not_started"] = list(self.pending) if self.out["stop_reason"] else []
+        return self.out
+
+    def _not_done(self, jobs: list[Job], force: bool) -> list[Job]:
+        """The grid's distinct jobs without a done row (all of them with ``force``)."""
+        todo, seen = [], set()
+        for job in jobs:
+            if job.key in seen:
+                continue
+            seen.add(job.key)
+            row = self.store.get(job.key)
+            if row is not None and row["status"] == "done" and not force:
+                self.out["skipped"].append(job)
+            else:
+                todo.append(job)
+        return todo
+
+    def _submit_while_room(self) -> None:
+        while (self.pending and len(self.running) < self.backend.capacity
+               and STOP.reason is None):
+            job = self.pending.popleft()
+            self.store.mark_running(job.key, job.to_dict(), job_dir(self.runs_dir, job))
+            self.backend.submit(job.key_str, job.to_dict())
+            self.running[job.key_str] = job
+
+    def _handle(self, kind: str, key: str, payload) -> None:
+        if kind == "progress":
+            self.bar.update(key, payload)
+        elif kind == "result":
+            self._finished(key, payload)
+        elif kind == "error" and self._may_retry(key, payload):
+            self._retry(key, payload)
+        elif kind == "error":
+            self._failed(key, payload)
+
+    def _finished(self, key: str, metrics: dict) -> None:
+        job = self.running.pop(key)
+        self.store.mark_done(job.key, metrics)
+        self.out["done"].append(job)
+        self.bar.finish(key, self.totals[key], failed=False)
+
+    def _may_retry(self, key: str, error) -> bool:
+        return (str(error).startswith(WORKER_DIED) and self.retried[key] < self.retries
+                and STOP.reason is None)
+
+    def _retry(self, key: str, error) -> None:
+        job = self.running.pop(key)
+        self.retried[key] += 1
+        self.pending.appendleft(job)
+        self.bar.write(f"ood-eval: {error} — {_describe(job)}; starting it again from its "
+                       f"last checkpoint (retry {self.retried[key]} of {self.retries})")
+
+    def _failed(self, key: str, error) -> None:
+        job = self.running.pop(key)
+        self.store.mark_failed(job.key, str(error))
+        self.out["failed"].append(job)
+        self.bar.finish(key, self.totals[key], failed=True)
+        last = str(error).strip().splitlines()[-1] if error else "?"
+        self.bar.write(f"ood-eval: job failed: {_describe(job)}: {last}")
+
+
+def _describe(job: Job) -> str:
+    r = job.request
+    return f"{r.agent} {r.env_id} {job.protocol} seed {r.seed}"
