@@ -106,6 +106,9 @@ class ShiftKwarg:
     optional: bool = False   # None is valid too ("not set")
     # the variant's own value only: it says which env this is, not a severity
     fixed_by_id: bool = False
+    # copied into every episode's context under its own name (shifts.sample_context);
+    # the other rows enter it as what they produce (the sampled azimuth, the split)
+    in_context: bool = False
 
     @property
     def valid_text(self) -> str:
@@ -132,16 +135,18 @@ SHIFT_KWARGS: dict[str, ShiftKwarg] = {k.name: k for k in (
     ShiftKwarg("elevation", "float", (-89.0, 90.0), None, None,
                "camera elevation (deg below the horizon); `None` = the task's camera",
                optional=True),
-    ShiftKwarg("gravity_scale", "float", (0.1, 3.0), 1.0, None, "multiplies `opt.gravity`"),
+    ShiftKwarg("gravity_scale", "float", (0.1, 3.0), 1.0, None, "multiplies `opt.gravity`",
+               in_context=True),
     ShiftKwarg("friction_scale", "float", (0.05, 5.0), 1.0, None,
-               "multiplies the sliding friction of every geom"),
+               "multiplies the sliding friction of every geom", in_context=True),
     ShiftKwarg("n_objects", "int", (1, 3), 1, BLOCK_TASKS,
-               "dynamic blocks: the goal block `object0` and pushable distractors"),
+               "dynamic blocks: the goal block `object0` and pushable distractors",
+               in_context=True),
     ShiftKwarg("goal_band", "pair", (0.0, 1.0), (0.0, 0.5), GOAL_TASKS,
                "goals drawn between these fractions of the workspace radius, uniformly in "
-               "area (FetchReach: in volume, 3-D)"),
+               "area (FetchReach: in volume, 3-D)", in_context=True),
     ShiftKwarg("block_mass", "float", (0.1, 50.0), 2.0, BLOCK_TASKS,
-               "kg, Fetch block `object0`, inertia scaled with it"),
+               "kg, Fetch block `object0`, inertia scaled with it", in_context=True),
     ShiftKwarg("dist_split", "choice", (None, "train", "test"), None, DIST_TASKS,
                '`"train"` (lower 80 %) or `"test"` (upper 20 %) of the Dist ranges; another '
                "value than the ID's raises `ValueError`, and so does passing a factor the "

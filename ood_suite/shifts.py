@@ -139,17 +139,12 @@ def dist_interval(name: str, split: str) -> tuple[float, float]:
 
 def sample_context(params: Mapping[str, Any], rng: np.random.Generator) -> dict[str, Any]:
     """The episode's context: every sampled or fixed shift value (no model access)."""
-    ctx: dict[str, Any] = {
-        "azimuth": float(rng.uniform(*params["azimuth_range"])),
-        "gravity_scale": params["gravity_scale"],
-        "friction_scale": params["friction_scale"],
-        "torso_mass_scale": 1.0,
-        "damping_scale": 1.0,
-        "n_objects": params["n_objects"],
-        "goal_band": params["goal_band"],
-        "block_mass": params["block_mass"],
-        "split": params["dist_split"] or "fixed",
-    }
+    ctx: dict[str, Any] = {"azimuth": float(rng.uniform(*params["azimuth_range"]))}
+    ctx.update({name: params[name] for name, row in catalog.SHIFT_KWARGS.items()
+                if row.in_context})
+    # the factors a Dist split draws are 1 (Train) on every other env
+    ctx.update({name: 1.0 for name in catalog.DIST_RANGES if name not in ctx})
+    ctx["split"] = params["dist_split"] or "fixed"
     if params["dist_split"] is not None:
         for name in catalog.DIST_RANGES:
             ctx[name] = float(rng.uniform(*dist_interval(name, params["dist_split"])))

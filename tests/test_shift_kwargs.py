@@ -8,6 +8,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ood_suite import catalog, shifts
@@ -83,6 +84,25 @@ def test_valid_values_are_accepted_where_the_kwarg_applies(kw):
             p = shifts.resolve_params(task, variant_with(task, kw, value), {kw.name: value})
             canonical = shifts.check_kwarg(kw, value)
             assert p[kw.name] == canonical and type(p[kw.name]) is type(canonical)
+
+
+@pytest.mark.parametrize("kw", [kw for kw in KWARGS if kw.in_context],
+                         ids=[kw.name for kw in KWARGS if kw.in_context])
+def test_a_context_kwarg_reaches_the_episode_context_as_given(kw):
+    """``in_context`` rows are copied into ``info["context"]`` by name, from the table."""
+    task = applies_to(kw)[0]
+    value = other_values(kw)[0]
+    p = shifts.resolve_params(task, variant_with(task, kw, value), {kw.name: value})
+    ctx = shifts.sample_context(p, np.random.default_rng(0))
+    assert ctx[kw.name] == p[kw.name] != kw.train
+
+
+def test_the_episode_context_has_a_value_for_every_context_row_and_dist_factor():
+    ctx = shifts.sample_context(shifts.resolve_params("WalkerWalk", "Train", {}),
+                                np.random.default_rng(0))
+    names = {kw.name for kw in KWARGS if kw.in_context} | set(catalog.DIST_RANGES)
+    assert names <= set(ctx) and all(ctx[n] == 1.0 for n in catalog.DIST_RANGES)
+    assert ctx["split"] == "fixed" and ctx["azimuth"] == 0.0
 
 
 @pytest.mark.parametrize("kw, value, message",
