@@ -305,15 +305,20 @@ def test_dmc_state_and_action_mapping_are_bit_identical_to_the_plain_formulas(ta
         obs = env._dm.task.get_observation(env._physics)   # what the old code recomputed
         ref = np.concatenate([np.asarray(obs[k], np.float64).ravel() for k in obs])
         assert state.tobytes() == ref.tobytes()
-    acts = np.concatenate([rng.uniform(-1, 1, (200, *env.action_space.shape)),
-                           rng.normal(0, 1e-30, (20, *env.action_space.shape)),
-                           np.ones((1, *env.action_space.shape)),
-                           -np.ones((1, *env.action_space.shape))]).astype(np.float32)
+    shape = env.action_space.shape
+    edges = np.array([0.0, -0.0, 1.0, -1.0, 2.0 ** -29, -(2.0 ** -30), 1e-45, -1 + 2.0 ** -24,
+                      1 - 2.0 ** -24, 3.0, -7.5, 1e30])
+    acts = np.concatenate([rng.uniform(-1, 1, (200, *shape)),
+                           rng.normal(0, 1e-30, (20, *shape)),   # where a + 1 - 1 != a
+                           rng.uniform(-3, 3, (20, *shape)),     # clipped
+                           rng.choice(edges, (40, *shape))]).astype(np.float32)
     env.reset(seed=1)
     for a in acts:   # the command the actuators got is the old numpy formula's, bit for bit
         env.step(a)
-        old = env._act_low + (a.astype(np.float64) + 1.0) * 0.5 * env._act_span
+        old = env._act_low + (np.clip(a, -1, 1).astype(np.float64) + 1.0) * 0.5 * env._act_span
         assert env.data.ctrl.tobytes() == old.tobytes()
+        if env._needs_reset:
+            env.reset(seed=2)
 
 
 # ---- what is the paper's and what is the suite's ---------------------------------------------

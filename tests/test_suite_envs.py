@@ -258,7 +258,10 @@ def test_dist_split_cannot_be_combined_with_a_friction_override():
 
 @pytest.mark.parametrize("action", [np.zeros(5, np.float32), np.zeros((1, 6), np.float32),
                                     np.array([np.nan, 0, 0, 0, 0, 0], np.float32),
-                                    np.array([np.inf, 0, 0, 0, 0, 0], np.float32)])
+                                    np.array([np.inf, 0, 0, 0, 0, 0], np.float32),
+                                    np.array([0, 0, 0, 0, 0, np.nan], np.float32),
+                                    np.array([1, -np.inf, 0, 0, 0, 0], np.float32),
+                                    np.array([np.inf, -np.inf, 0, 0, 0, 0], np.float32)])
 def test_bad_actions_raise(action):
     env = gym.make("OOD/WalkerWalk-Train-v0", obs_mode="state").unwrapped
     env.reset(seed=0)

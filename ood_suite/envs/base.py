@@ -169,7 +169,7 @@ class OODEnv(gym.Env):
     def _reset_sim(self, ctx: dict[str, Any]) -> None:
         raise NotImplementedError
 
-    def _step_sim(self, action: np.ndarray) -> tuple[float, bool, bool, dict[str, Any]]:
+    def _step_sim(self, action: list[float]) -> tuple[float, bool, bool, dict[str, Any]]:
         raise NotImplementedError
 
     def _render_frame(self, size: int) -> np.ndarray:
@@ -251,18 +251,22 @@ class OODEnv(gym.Env):
             raise ValueError("render() needs render_mode='rgb_array' (pass it to gym.make)")
         return self._render_frame(self.size)
 
-    def _check_action(self, action) -> np.ndarray:
+    def _check_action(self, action) -> list[float]:
+        """The action as Python floats (its float32 values), clipped to [-1, 1]; a wrong
+        shape, a NaN or an inf raises ``ValueError``."""
         a = np.asarray(action, dtype=np.float32)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action has shape {a.shape}; expected {self.action_space.shape}")
-        # Python's min/max over a handful of floats is several times faster than numpy's
-        # reductions on a tiny array (this runs every step); NaN fails both comparisons.
+        # Python floats: on a handful of them, builtins are several times faster than numpy's
+        # reductions on a tiny array (this runs every step). A sum of float32 values cannot
+        # overflow a double, so it is finite exactly when every element is.
         values = a.tolist()
-        lo, hi = min(values), max(values)
-        if not (math.isfinite(lo) and math.isfinite(hi)) or any(v != v for v in values):
+        if not math.isfinite(sum(values)):
             raise ValueError(f"action contains NaN or inf: {a}")
+        if -1.0 <= min(values) and max(values) <= 1.0:
+            return values
         # Out-of-range actions are clipped, as the actuators would saturate anyway.
-        return a if -1.0 <= lo and hi <= 1.0 else np.clip(a, -1.0, 1.0)
+        return [-1.0 if v < -1.0 else 1.0 if v > 1.0 else v for v in values]
 
     def _observation(self):
         if self.obs_mode == "state":

@@ -104,13 +104,13 @@ class DMCEnv(OODEnv):
         ctx["goal_radius"] = radius
         ctx["workspace_radius"] = REACHER_WORKSPACE
 
-    def _step_sim(self, action: np.ndarray):
+    def _step_sim(self, action: list[float]):
         reward = 0.0
         # low + (a + 1) * 0.5 * span, elementwise in Python floats: the same IEEE double
         # operations in the same order as numpy's (bit-identical, tested), without the
         # per-call cost of five ufuncs on a tiny array
         command = np.array([low + (a + 1.0) * 0.5 * span
-                            for a, (low, span) in zip(action.tolist(), self._act_map)])
+                            for a, (low, span) in zip(action, self._act_map)])
         for _ in range(self.action_repeat):
             self._timestep = self._dm.step(command)
             reward += self._timestep.reward or 0.0
