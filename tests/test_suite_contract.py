@@ -321,6 +321,34 @@ def test_dmc_state_and_action_mapping_are_bit_identical_to_the_plain_formulas(ta
             env.reset(seed=2)
 
 
+@pytest.mark.parametrize("task", ["ReacherHard", "QuadrupedRun"])   # [-1, 1] and mapped
+def test_dmc_rewards_and_episode_end_are_the_plain_loops_bit_for_bit(task):
+    """Steps through the env against a second env's dm_control stepped by the plain loop:
+    the old formula's command, numpy-scalar reward sums, ``last()`` and ``discount``."""
+    env = gym.make(f"OOD/{task}-Train-v0", obs_mode="state").unwrapped
+    ref = gym.make(f"OOD/{task}-Train-v0", obs_mode="state").unwrapped
+    env.reset(seed=3)
+    ref.reset(seed=3)
+    rng = np.random.default_rng(1)
+    agent_steps = catalog.TASKS[task].agent_steps(env.action_repeat)
+    for t in range(agent_steps + 1):
+        a = rng.uniform(-1.2, 1.2, env.action_space.shape).astype(np.float32)
+        _, reward, terminated, truncated, _ = env.step(a)
+        command = ref._act_low + (np.clip(a, -1, 1).astype(np.float64) + 1) * 0.5 * ref._act_span
+        want = 0.0
+        for _ in range(ref.action_repeat):
+            ts = ref._dm.step(command)
+            want += ts.reward or 0.0
+            if ts.last():
+                break
+        assert reward == float(want) and type(reward) is float
+        assert (terminated, truncated) == (ts.last() and ts.discount == 0.0,
+                                           ts.last() and ts.discount != 0.0)
+        if terminated or truncated:
+            break
+    assert truncated and t == agent_steps - 1
+
+
 # ---- what is the paper's and what is the suite's ---------------------------------------------
 def test_list_marks_the_papers_pairs_and_the_suites_extensions(capsys):
     import json

@@ -138,6 +138,7 @@ class OODEnv(gym.Env):
 
         n_act = self._action_dim()
         self.action_space = gym.spaces.Box(-1.0, 1.0, (n_act,), np.float32)
+        self._action_shape = self.action_space.shape   # read every step: no property call
         pixels = gym.spaces.Box(0, 255, (self.size, self.size, 3), np.uint8)
         state = gym.spaces.Box(-np.inf, np.inf, (self._state_dim(),), np.float64)
         self.observation_space = {"pixels": pixels, "state": state,
@@ -255,8 +256,8 @@ class OODEnv(gym.Env):
         """The action as Python floats (its float32 values), clipped to [-1, 1]; a wrong
         shape, a NaN or an inf raises ``ValueError``."""
         a = np.asarray(action, dtype=np.float32)
-        if a.shape != self.action_space.shape:
-            raise ValueError(f"action has shape {a.shape}; expected {self.action_space.shape}")
+        if a.shape != self._action_shape:
+            raise ValueError(f"action has shape {a.shape}; expected {self._action_shape}")
         # Python floats: on a handful of them, builtins are several times faster than numpy's
         # reductions on a tiny array (this runs every step). A sum of float32 values cannot
         # overflow a double, so it is finite exactly when every element is.

@@ -20,6 +20,9 @@ from ood_suite.envs.base import OODEnv, gl_made, gl_started
 
 # Reacher: arm 0.12 + hand 0.12 to the finger (reacher.xml), the radius goals live in.
 REACHER_WORKSPACE = 0.24
+# the smallest |a| of a float32 in [-1, 1] for which a + 1 is exact in a double (its last
+# bit is then >= 2**-52): DMCEnv._command's shortcut
+_SMALLEST_EXACT = 2.0 ** -29
 
 
 class DMCEnv(OODEnv):
@@ -51,6 +54,7 @@ class DMCEnv(OODEnv):
         self._act_low = aspec.minimum.astype(np.float64)
         self._act_span = (aspec.maximum - aspec.minimum).astype(np.float64)
         self._act_map = list(zip(self._act_low.tolist(), self._act_span.tolist()))
+        self._unit_actuators = all(m == (-1.0, 2.0) for m in self._act_map)
         self.camera_id = info.camera
         self._torso = (mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, info.torso)
                        if info.torso else None)
@@ -106,19 +110,26 @@ class DMCEnv(OODEnv):
 
     def _step_sim(self, action: list[float]):
         reward = 0.0
-        # low + (a + 1) * 0.5 * span, elementwise in Python floats: the same IEEE double
-        # operations in the same order as numpy's (bit-identical, tested), without the
-        # per-call cost of five ufuncs on a tiny array
-        command = np.array([low + (a + 1.0) * 0.5 * span
-                            for a, (low, span) in zip(action, self._act_map)])
+        command = self._command(action)
         for _ in range(self.action_repeat):
-            self._timestep = self._dm.step(command)
-            reward += self._timestep.reward or 0.0
-            if self._timestep.last():
-                break
-        last = self._timestep.last()
-        terminated = bool(last and self._timestep.discount == 0.0)
-        return reward, terminated, bool(last and not terminated), {}
+            self._timestep = ts = self._dm.step(command)
+            reward += float(ts.reward or 0.0)   # a float sum: the same doubles, no numpy scalars
+            if ts.last():
+                terminated = bool(ts.discount == 0.0)
+                return reward, terminated, not terminated, {}
+        return reward, False, False, {}
+
+    def _command(self, action: list[float]) -> np.ndarray:
+        """The actuator command: low + (a + 1) * 0.5 * span, elementwise in Python floats —
+        the same IEEE double operations in the same order as numpy's (bit-identical,
+        tested), without the per-call cost of five ufuncs on a tiny array. With every
+        actuator in [-1, 1] (all tasks but Quadruped) that is ``a`` itself, exactly, for
+        every float32 |a| >= 2**-29 (``a + 1`` is then exact in a double); smaller ones,
+        0 included, take the formula."""
+        if self._unit_actuators and min(map(abs, action)) >= _SMALLEST_EXACT:
+            return np.array(action)
+        return np.array([low + (a + 1.0) * 0.5 * span
+                         for a, (low, span) in zip(action, self._act_map)])
 
     def _render_frame(self, size: int) -> np.ndarray:
         new = self._camera is None or self._camera_size != size
