@@ -77,8 +77,10 @@ def _retention(results, env: str, col: str) -> list[float | None]:
 
 def _aggregates(ctx: Context, results, ood: list[str]) -> tuple[list[str], list[str], dict]:
     """IQM over (seeds x OOD envs) of the normalised score and of the retention, on the
-    envs where every column that has results has all of its seeds."""
-    mats, keeps, why = {}, {}, {}
+    envs where every column that has results has all of its seeds. A seed not run on any
+    shifted env is left out of its column (which then counts fewer runs), so one agent's
+    missing seed does not take every env out of every agent's aggregate."""
+    mats, keeps, why, partial = {}, {}, {}, {}
     for col, *_ in COLUMNS:
         n = len(results[(ood[0], col)].values) if ood else 0
         m = np.full((n, len(ood)), np.nan)
@@ -91,14 +93,20 @@ def _aggregates(ctx: Context, results, ood: list[str]) -> tuple[list[str], list[
             for i, r in enumerate(_retention(results, env, col)):
                 if r is not None:
                     k[i, j] = r
-        if n and not np.isnan(m).all():
+        ran = ~np.isnan(m).all(axis=1)
+        if ran.any() and not ran.all():
+            partial[col] = f"{int(ran.sum())} of {n} seeds; the others not run yet"
+        m, k = m[ran], k[ran]
+        if m.size:
             mats[col], keeps[col] = m, k
         else:
             why[col] = missing_reason(results[(ood[0], col)]) if ood else "no env"
     lines = ["#### Across the shifted envs (IQM, rliable)", ""]
     for col, reason in why.items():
         lines.append(f"- **{col}**: not in the aggregates ({reason}).")
-    summary: dict = {"excluded": why}
+    for col, reason in partial.items():
+        lines.append(f"- **{col}**: in the aggregates with {reason}.")
+    summary: dict = {"excluded": why, "partial": partial}
     mask = S.complete_tasks(mats) if mats else np.zeros(len(ood), bool)
     used = [e for e, u in zip(ood, mask) if u]
     summary["envs_used"] = used
@@ -108,7 +116,8 @@ def _aggregates(ctx: Context, results, ood: list[str]) -> tuple[list[str], list[
                      "aggregate yet.")
         return lines, figs, summary
     lines.append(f"- Envs used ({len(used)} of {len(ood)}: those where every column with "
-                 f"results has all its seeds): {', '.join(map(short_env, used))}.")
+                 f"results has a score for each seed it ran): "
+                 f"{', '.join(map(short_env, used))}.")
     score = S.iqm_estimates({c: m[:, mask] for c, m in mats.items()}, reps=ctx.reps)
     kept = {c: k[:, mask] for c, k in keeps.items() if not np.isnan(k[:, mask]).any()}
     retention = S.iqm_estimates(kept, reps=ctx.reps) if kept else {}

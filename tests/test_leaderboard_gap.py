@@ -27,9 +27,9 @@ def train_score(agent: str, seed: int) -> float:
 KEEPS = {"dreamerv3-rnd": 0.5, "oracle": 0.75, "random": 1.0}
 
 
-@pytest.fixture(scope="module")
-def ctx(tmp_path_factory):
-    d = tmp_path_factory.mktemp("gap")
+def fixture_context(d, dreamsac_seeds=()):
+    """A store with every gap job but DreamSAC's (except ``dreamsac_seeds`` of its
+    zero-shot column) and DreamerV3+RND's Opt B."""
     store = ResultsStore(str(d / "r.sqlite"))
     c = Context("cpu", SEEDS, store, grid.MeasurementStore(store), str(d / "r.sqlite"),
                 str(d / "runs"), str(d / "figs"), 200, (), ["WalkerWalk"])
@@ -37,18 +37,25 @@ def ctx(tmp_path_factory):
         assert rc.reason is None, rc.reason
         for job in rc.jobs:
             agent = job.request.agent
-            if agent == "dreamsac" or (agent == "dreamerv3-rnd"
-                                       and rc.protocol == "fewshot-b") \
+            wanted = agent != "dreamsac" or (rc.protocol == "zeroshot-a"
+                                             and job.request.seed in dreamsac_seeds)
+            if not wanted or (agent == "dreamerv3-rnd" and rc.protocol == "fewshot-b") \
                     or store.get(job.key) is not None:
                 continue                                   # left missing on purpose
             ret = train_score(agent, job.request.seed)
             if not job.request.env_id.endswith("-Train-v0"):
-                ret *= KEEPS[agent]
+                ret *= KEEPS.get(agent, 0.5)
             store.mark_running(job.key, job.to_dict())
             store.mark_done(job.key, {"metrics": {"return_mean": ret, "episodes": 10},
                                       "phases": []})
+    return c
+
+
+@pytest.fixture(scope="module")
+def ctx(tmp_path_factory):
+    c = fixture_context(tmp_path_factory.mktemp("gap"))
     yield c
-    store.close()
+    c.store.close()
 
 
 def test_random_and_the_oracle_run_one_seed_the_learners_all(ctx):
@@ -84,6 +91,21 @@ def test_scores_retention_and_aggregates_from_known_values(ctx):
     # 4 envs x seeds 0, 1 at half of 400 / 500: IQM of 200 / 250 (x4 each) is 0.225
     assert "| 0.225 [" in iqm and "| 0.50 [0.50, 0.50]" in iqm and "2 × 4" in iqm
     assert all(os.path.exists(f) for f in out.figures) and len(out.figures) == 2
+
+
+def test_a_column_missing_a_seed_does_not_take_the_others_out_of_the_aggregates(tmp_path):
+    c = fixture_context(tmp_path, dreamsac_seeds=(0,))
+    try:
+        out, _ = run_table("gap", c, run=False)
+    finally:
+        c.store.close()
+    agg = out.markdown.split("#### Across the shifted envs")[1]
+    assert "**DreamSAC zero-shot**: in the aggregates with 1 of 2 seeds" in agg
+    rows = {x.split(" |")[0].strip("| "): x for x in agg.splitlines() if x.startswith("| ")}
+    assert "2 × 4" in rows["DreamerV3+RND zero-shot"] and "| 0.225 [" in rows[
+        "DreamerV3+RND zero-shot"]                      # as without DreamSAC's one seed
+    assert "1 × 4" in rows["DreamSAC zero-shot"] and "| 0.200 (no CI" in rows[
+        "DreamSAC zero-shot"]                           # seed 0: 400 x 0.5 on every env
 
 
 def test_leaderboard_sections_keep_the_other_budgets(ctx, tmp_path):
