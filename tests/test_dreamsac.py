@@ -80,6 +80,27 @@ def test_module_shapes_at_paper_slot_layout():
     assert sum(isinstance(m, torch.nn.ELU) for m in actor.modules()) == 4
 
 
+def test_tanh_entropy_is_exact_and_pulls_a_saturated_sample_back():
+    """The change of variables log(1 - tanh^2 u) is exact, finite where tanh^2 rounds to 1,
+    and its gradient stays -2 sign(u) at a saturated sample. (The 1e-6 floor it replaced
+    gave 0.016 at u = 10 and nothing beyond: a saturated actor stayed bang-bang.)"""
+    from agents.dreamsac.behavior import TanhNormal, log_one_minus_tanh_sq
+    u = torch.tensor([-3.0, -0.5, 0.0, 0.7, 2.5], dtype=torch.float64)
+    assert torch.allclose(log_one_minus_tanh_sq(u), torch.log(1 - torch.tanh(u) ** 2),
+                          rtol=1e-12)
+    loc = torch.tensor([[10.0, -30.0]], requires_grad=True)
+    d = TanhNormal(loc, torch.full((1, 2), 0.1))
+    d.sample_from(torch.zeros(1, 2))
+    ent = d.entropy()
+    assert torch.isfinite(ent).all()
+    # H[N(mu, 0.1)] + 2 (log 2 - |u| - softplus(-2|u|)) summed over the two dimensions
+    expected = 2 * (0.5 + 0.5 * math.log(2 * math.pi) + math.log(0.1)) \
+        + 2 * (2 * math.log(2) - 40.0)
+    assert float(ent.detach()) == pytest.approx(expected, rel=1e-5)
+    ent.sum().backward()
+    assert torch.allclose(loc.grad, torch.tensor([[-2.0, 2.0]]), atol=1e-6)
+
+
 def test_sinusoidal_position_embedding():
     pe = sinusoidal_2d(8, 8, 16)
     assert pe.shape == (8, 8, 16)

@@ -70,7 +70,9 @@ class DreamSAC(DreamerAgent):
     # transformer predictor, L_dyn reaches the encoder (DreamerV3's gradient path); and
     # issue 14 — the augmentations' seeds come from a host generator (no device sync),
     # imagination draws its action noise for all starts at once and may run in chunks.
-    version = "4"
+    # 5: the actor's entropy uses the exact log(1 − tanh²u) (its old 1e-6 floor let the
+    # actor saturate into a bang-bang policy; issue 17).
+    version = "5"
 
     behavior_class = DreamSACBehavior
     resolve_config = staticmethod(resolve_config)

@@ -3,7 +3,11 @@
 Both are MLPs of ``ac_layers`` × ``ac_units`` (paper: 4 × 256) with ELU. The actor is a
 tanh-Gaussian: a = tanh(u), u ~ N(μ, σ), σ in [min_std, max_std]; its mode is tanh(μ).
 Its entropy is H[N(μ, σ)] + Σ log(1 − tanh²(u)) at the last drawn sample (a one-sample
-estimate of the change of variables; at μ before any sample). The critic is the
+estimate of the change of variables; at μ before any sample), computed as
+2(log 2 − u − softplus(−2u)): exact for every u, finite where tanh²(u) rounds to 1, and
+with the restoring gradient −2·sign(u) of a saturated sample. (The former
+log(1 − tanh²u + 1e-6) floored at −13.8 per dimension and passed no gradient once
+|u| ≳ 7, so an actor that drifted into saturation stayed there: a bang-bang policy.) The critic is the
 backbone's two-hot value head with a slow EMA copy. Everything else (λ-returns, return
 normalisation per stream, the backprop estimator) is the backbone's
 :class:`agents.dreamer.behavior.Behavior`.
@@ -15,12 +19,13 @@ import math
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from agents.dreamer.behavior import Critic
 
 from .chunked import ChunkedBehavior
 
-__all__ = ["elu_mlp", "TanhNormal", "TanhActor", "EluCritic", "DreamSACBehavior"]
+__all__ = ["elu_mlp", "log_one_minus_tanh_sq", "TanhNormal", "TanhActor", "EluCritic", "DreamSACBehavior"]
 
 
 def elu_mlp(inp: int, out: int, units: int, layers: int, outscale: float = 1.0) -> nn.Sequential:
@@ -37,6 +42,11 @@ def elu_mlp(inp: int, out: int, units: int, layers: int, outscale: float = 1.0) 
     nn.init.zeros_(head.bias)
     mods.append(head)
     return nn.Sequential(*mods)
+
+
+def log_one_minus_tanh_sq(u: torch.Tensor) -> torch.Tensor:
+    """log(1 − tanh²u) = log(4 e^{−2u} / (1 + e^{−2u})²), without the cancellation."""
+    return 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
 
 
 class TanhNormal:
@@ -60,7 +70,7 @@ class TanhNormal:
     def entropy(self) -> torch.Tensor:
         u = self.loc if self._u is None else self._u
         base = (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(self.std)).sum(-1)
-        return base + torch.log(1.0 - torch.tanh(u) ** 2 + 1e-6).sum(-1)
+        return base + log_one_minus_tanh_sq(u).sum(-1)
 
 
 class TanhActor(nn.Module):
