@@ -333,7 +333,7 @@ def test_dmc_rewards_and_episode_end_are_the_plain_loops_bit_for_bit(task):
     agent_steps = catalog.TASKS[task].agent_steps(env.action_repeat)
     for t in range(agent_steps + 1):
         a = rng.uniform(-1.2, 1.2, env.action_space.shape).astype(np.float32)
-        _, reward, terminated, truncated, _ = env.step(a)
+        state, reward, terminated, truncated, _ = env.step(a)
         command = ref._act_low + (np.clip(a, -1, 1).astype(np.float64) + 1) * 0.5 * ref._act_span
         want = 0.0
         for _ in range(ref.action_repeat):
@@ -344,9 +344,30 @@ def test_dmc_rewards_and_episode_end_are_the_plain_loops_bit_for_bit(task):
         assert reward == float(want) and type(reward) is float
         assert (terminated, truncated) == (ts.last() and ts.discount == 0.0,
                                            ts.last() and ts.discount != 0.0)
+        # the state is the plain loop's last observation, and dm_control's own bookkeeping
+        # (which its reset, a pickle and a direct user of env._dm see) is the plain loop's
+        flat = np.concatenate([np.asarray(v, np.float64).ravel() for v in ts.observation.values()])
+        assert state.tobytes() == flat.tobytes()
+        assert (env._dm._step_count, env._dm._reset_next_step) == \
+            (ref._dm._step_count, ref._dm._reset_next_step)
         if terminated or truncated:
             break
     assert truncated and t == agent_steps - 1
+
+
+def test_dmc_computes_one_observation_per_agent_step(monkeypatch):
+    """dm_control's Environment.step computes the observation at every control step; the
+    env needs it only at the last of an agent step's `action_repeat` ones."""
+    env = gym.make("OOD/CheetahRun-Train-v0", obs_mode="state").unwrapped
+    env.reset(seed=0)
+    assert env.action_repeat == 2
+    task = env._dm.task
+    calls = []
+    real = task.get_observation
+    monkeypatch.setattr(task, "get_observation", lambda physics: calls.append(1) or real(physics))
+    for _ in range(5):
+        env.step(np.zeros(env.action_space.shape, np.float32))
+    assert len(calls) == 5
 
 
 # ---- what is the paper's and what is the suite's ---------------------------------------------

@@ -170,7 +170,10 @@ class OODEnv(gym.Env):
     def _reset_sim(self, ctx: dict[str, Any]) -> None:
         raise NotImplementedError
 
-    def _step_sim(self, action: list[float]) -> tuple[float, bool, bool, dict[str, Any]]:
+    def _step_sim(self, action: np.ndarray, values: list[float]
+                  ) -> tuple[float, bool, bool, dict[str, Any]]:
+        """One agent step of the checked ``action`` (float32, in [-1, 1]); ``values`` is
+        the same action as Python floats."""
         raise NotImplementedError
 
     def _render_frame(self, size: int) -> np.ndarray:
@@ -208,8 +211,8 @@ class OODEnv(gym.Env):
                 "call reset() before step()" if not self.context else
                 "the episode has ended (terminated or truncated): call reset() before "
                 "step()")
-        action = self._check_action(action)
-        reward, terminated, truncated, info = self._step_sim(action)
+        action, values = self._check_action(action)
+        reward, terminated, truncated, info = self._step_sim(action, values)
         self._needs_reset = terminated or truncated
         info["context"] = self.context
         return self._observation(), float(reward), terminated, truncated, info
@@ -252,9 +255,9 @@ class OODEnv(gym.Env):
             raise ValueError("render() needs render_mode='rgb_array' (pass it to gym.make)")
         return self._render_frame(self.size)
 
-    def _check_action(self, action) -> list[float]:
-        """The action as Python floats (its float32 values), clipped to [-1, 1]; a wrong
-        shape, a NaN or an inf raises ``ValueError``."""
+    def _check_action(self, action) -> tuple[np.ndarray, list[float]]:
+        """The action as a float32 array and as Python floats (the same values), clipped
+        to [-1, 1]; a wrong shape, a NaN or an inf raises ``ValueError``."""
         a = np.asarray(action, dtype=np.float32)
         if a.shape != self._action_shape:
             raise ValueError(f"action has shape {a.shape}; expected {self._action_shape}")
@@ -265,9 +268,10 @@ class OODEnv(gym.Env):
         if not math.isfinite(sum(values)):
             raise ValueError(f"action contains NaN or inf: {a}")
         if -1.0 <= min(values) and max(values) <= 1.0:
-            return values
+            return a, values
         # Out-of-range actions are clipped, as the actuators would saturate anyway.
-        return [-1.0 if v < -1.0 else 1.0 if v > 1.0 else v for v in values]
+        a = np.clip(a, -1.0, 1.0)
+        return a, a.tolist()
 
     def _observation(self):
         if self.obs_mode == "state":

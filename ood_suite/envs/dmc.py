@@ -58,7 +58,8 @@ class DMCEnv(OODEnv):
         self.camera_id = info.camera
         self._torso = (mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, info.torso)
                        if info.torso else None)
-        # where each observation entry goes in the flat state vector (filled, not concatenated)
+        # where each observation entry goes in the flat state vector (filled, not concatenated:
+        # in a step between two MuJoCo steps the fill costs less CPU time, measured)
         self._obs_slices, start = [], 0
         for key, spec in self._dm.observation_spec().items():
             n = int(np.prod(spec.shape))
@@ -91,7 +92,7 @@ class DMCEnv(OODEnv):
         # dm_control keeps its own RandomState: reseed it from this env's generator so
         # reset(seed=s) fixes the initial state too.
         self._dm.task._random = np.random.RandomState(self._seed_from_rng())
-        self._timestep = self._dm.reset()
+        self._obs = self._dm.reset().observation
         if self.task == "ReacherHard":
             self._place_reacher_target(ctx)
         mujoco.mj_forward(self.model, self.data)
@@ -108,28 +109,42 @@ class DMCEnv(OODEnv):
         ctx["goal_radius"] = radius
         ctx["workspace_radius"] = REACHER_WORKSPACE
 
-    def _step_sim(self, action: list[float]):
+    def _step_sim(self, action: np.ndarray, values: list[float]):
+        # dm_control's Environment.step (dm_control 1.0.44, rl/control.py), control step by
+        # control step, less its observation: only the agent step's last control step needs
+        # one, so it is computed once per agent step, not `action_repeat` times (tested bit
+        # for bit against Environment.step, its step count and episode end included)
+        dm, task, physics = self._dm, self._dm.task, self._physics
+        command = self._command(action, values)
         reward = 0.0
-        command = self._command(action)
         for _ in range(self.action_repeat):
-            self._timestep = ts = self._dm.step(command)
-            reward += float(ts.reward or 0.0)   # a float sum: the same doubles, no numpy scalars
-            if ts.last():
-                terminated = bool(ts.discount == 0.0)
+            task.before_step(command, physics)
+            physics.step(dm._n_sub_steps)
+            task.after_step(physics)
+            reward += float(task.get_reward(physics) or 0.0)   # a float sum, no numpy scalars
+            dm._step_count += 1
+            discount = (1.0 if dm._step_count >= dm._step_limit
+                        else task.get_termination(physics))
+            if discount is not None:   # the episode is over: dm_control's LAST step
+                dm._reset_next_step = True
+                self._obs = task.get_observation(physics)
+                terminated = bool(discount == 0.0)
                 return reward, terminated, not terminated, {}
+        self._obs = task.get_observation(physics)
         return reward, False, False, {}
 
-    def _command(self, action: list[float]) -> np.ndarray:
+    def _command(self, action: np.ndarray, values: list[float]) -> np.ndarray:
         """The actuator command: low + (a + 1) * 0.5 * span, elementwise in Python floats —
         the same IEEE double operations in the same order as numpy's (bit-identical,
         tested), without the per-call cost of five ufuncs on a tiny array. With every
         actuator in [-1, 1] (all tasks but Quadruped) that is ``a`` itself, exactly, for
-        every float32 |a| >= 2**-29 (``a + 1`` is then exact in a double); smaller ones,
-        0 included, take the formula."""
-        if self._unit_actuators and min(map(abs, action)) >= _SMALLEST_EXACT:
-            return np.array(action)
+        every float32 |a| >= 2**-29 (``a + 1`` is then exact in a double): the float32
+        array goes to dm_control as it came (it copies it into the float64 ``ctrl``,
+        exactly); smaller ones, 0 included, take the formula."""
+        if self._unit_actuators and min(map(abs, values)) >= _SMALLEST_EXACT:
+            return action
         return np.array([low + (a + 1.0) * 0.5 * span
-                         for a, (low, span) in zip(action, self._act_map)])
+                         for a, (low, span) in zip(values, self._act_map)])
 
     def _render_frame(self, size: int) -> np.ndarray:
         new = self._camera is None or self._camera_size != size
@@ -145,8 +160,8 @@ class DMCEnv(OODEnv):
         return frame
 
     def _state(self) -> np.ndarray:
-        # the observation dm_control computed in its own reset / step (not a second time)
-        obs = self._timestep.observation
+        # the observation of dm_control's reset or of the agent step's last control step
+        obs = self._obs
         state = np.empty(self._state_len)
         for key, where, multi_dim in self._obs_slices:
             state[where] = obs[key].reshape(-1) if multi_dim else obs[key]
@@ -163,7 +178,7 @@ class DMCEnv(OODEnv):
         state = np.empty(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION))
         mujoco.mj_getState(m, d, state, mujoco.mjtState.mjSTATE_INTEGRATION)
         dm = self._dm
-        return {"state": state, "timestep": self._timestep,
+        return {"state": state, "observation": self._obs,
                 "model": {f: getattr(m, f).copy() for f in self._EPISODE_MODEL_FIELDS},
                 "task_random": dm.task._random, "step_count": dm._step_count,
                 "reset_next_step": dm._reset_next_step}
@@ -177,7 +192,7 @@ class DMCEnv(OODEnv):
         dm = self._dm
         dm.task._random = sim["task_random"]
         dm._step_count, dm._reset_next_step = sim["step_count"], sim["reset_next_step"]
-        self._timestep = sim["timestep"]
+        self._obs = sim["observation"]
 
     def close(self) -> None:
         self._camera = None

@@ -320,8 +320,8 @@ class FetchEnv(OODEnv):
             "goal_radius": float(np.linalg.norm(self._base.goal[:len(centre)] - centre))})
         self._base.goal_radius = self.context["goal_radius"]
 
-    def _step_sim(self, action: list[float]):
-        self._obs, reward, _, _, base_info = self._base.step(np.array(action, np.float64))
+    def _step_sim(self, action: np.ndarray, values: list[float]):
+        self._obs, reward, _, _, base_info = self._base.step(action.astype(np.float64))
         self._steps += 1
         self._version += 1
         info = {"is_success": float(base_info["is_success"])}
