@@ -321,7 +321,8 @@ def test_dmc_state_and_action_mapping_are_bit_identical_to_the_plain_formulas(ta
             env.reset(seed=2)
 
 
-@pytest.mark.parametrize("task", ["ReacherHard", "QuadrupedRun"])   # [-1, 1] and mapped
+@pytest.mark.parametrize("task", ["ReacherHard", "QuadrupedRun",   # [-1, 1] and mapped actuators
+                                  "HumanoidWalk"])   # the richest observation
 def test_dmc_rewards_and_episode_end_are_the_plain_loops_bit_for_bit(task):
     """Steps through the env against a second env's dm_control stepped by the plain loop:
     the old formula's command, numpy-scalar reward sums, ``last()`` and ``discount``."""
