@@ -101,6 +101,23 @@ def test_tanh_entropy_is_exact_and_pulls_a_saturated_sample_back():
     assert torch.allclose(loc.grad, torch.tensor([[-2.0, 2.0]]), atol=1e-6)
 
 
+def test_posterior_mean_is_softly_bounded():
+    """|posterior mean| < post_bound however large the MLP's output (unbounded, the latents'
+    scale drifted to ~500 in pretraining and the Hamiltonian prior could not follow);
+    inside the bound it is nearly the identity; post_bound=None is the unbounded mean."""
+    b, t = 2, 3
+    for bound in (5.0, None):
+        cfg = resolve_config({"preset": "tiny", "post_bound": bound})
+        dyn = SlotHamiltonianDynamics(16, 8, 2, cfg)
+        with torch.no_grad():
+            dyn.post_net[-1].bias[: cfg["slot_dim"]] = 40.0     # a mean far out
+        emb = torch.randn(b, t, 16 * 8, generator=torch.Generator().manual_seed(0))
+        post, _ = dyn.observe(emb, torch.zeros(b, t, 2), torch.zeros(b, t, dtype=torch.bool))
+        m = post["mean"].abs().max()
+        assert (m < 5.0) if bound else (m > 30.0)
+    assert 5.0 * math.tanh(0.5 / 5.0) == pytest.approx(0.5, rel=4e-3)
+
+
 def test_sinusoidal_position_embedding():
     pe = sinusoidal_2d(8, 8, 16)
     assert pe.shape == (8, 8, 16)

@@ -93,6 +93,7 @@ class SlotHamiltonianDynamics(nn.Module):
         self.action_dim = action_dim
         self.deter_dim = cfg["deter"]
         self.min_std = cfg["min_std"]
+        self.post_bound = cfg["post_bound"]
         self.train_integrator = cfg["train_integrator"]
         self.imag_integrator = cfg["imag_integrator"]
         self.imag_noise = bool(cfg["imag_noise"])
@@ -192,6 +193,11 @@ class SlotHamiltonianDynamics(nn.Module):
         slots, _ = self.slot_attn(None, init, kv)
         x = self.post_slot(slots) + self.post_h(deter).unsqueeze(-2)
         mean, raw = self.post_net(x).chunk(2, -1)
+        if self.post_bound is not None:
+            # a soft bound on the posterior's mean: unbounded, the latents' scale drifts up
+            # in reward-free pretraining (raising the signal over the fixed min_std noise)
+            # until the Hamiltonian prior cannot follow them (BENCHMARK.md, "Budgets")
+            mean = self.post_bound * torch.tanh(mean / self.post_bound)
         std = self._std(raw)
         return {"deter": deter, "z": self._sample(mean, std, sample), "mean": mean,
                 "std": std, "slots": slots}
