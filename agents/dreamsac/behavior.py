@@ -7,8 +7,8 @@ estimate of the change of variables; at μ before any sample), computed as
 2(log 2 − u − softplus(−2u)): exact for every u, finite where tanh²(u) rounds to 1, and
 with the restoring gradient −2·sign(u) of a saturated sample. (The former
 log(1 − tanh²u + 1e-6) floored at −13.8 per dimension and passed no gradient once
-|u| ≳ 7, so an actor that drifted into saturation stayed there: a bang-bang policy.) The critic is the
-backbone's two-hot value head with a slow EMA copy. Everything else (λ-returns, return
+|u| ≳ 7, so an actor that drifted into saturation stayed there: a bang-bang policy.)
+The critic is the backbone's two-hot value head with a slow EMA copy. Everything else (λ-returns, return
 normalisation per stream, the backprop estimator) is the backbone's
 :class:`agents.dreamer.behavior.Behavior`.
 """
@@ -25,7 +25,8 @@ from agents.dreamer.behavior import Critic
 
 from .chunked import ChunkedBehavior
 
-__all__ = ["elu_mlp", "log_one_minus_tanh_sq", "TanhNormal", "TanhActor", "EluCritic", "DreamSACBehavior"]
+__all__ = ["elu_mlp", "log_one_minus_tanh_sq", "TanhNormal", "TanhActor", "EluCritic",
+           "DreamSACBehavior"]
 
 
 def elu_mlp(inp: int, out: int, units: int, layers: int, outscale: float = 1.0) -> nn.Sequential:
