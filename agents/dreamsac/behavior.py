@@ -8,8 +8,8 @@ estimate of the change of variables; at μ before any sample), computed as
 with the restoring gradient −2·sign(u) of a saturated sample. (The former
 log(1 − tanh²u + 1e-6) floored at −13.8 per dimension and passed no gradient once
 |u| ≳ 7, so an actor that drifted into saturation stayed there: a bang-bang policy.)
-The critic is the backbone's two-hot value head with a slow EMA copy. Everything else (λ-returns, return
-normalisation per stream, the backprop estimator) is the backbone's
+The critic is the backbone's two-hot value head with a slow EMA copy. Everything else
+(λ-returns, return normalisation per stream, the backprop estimator) is the backbone's
 :class:`agents.dreamer.behavior.Behavior`.
 """
 from __future__ import annotations
