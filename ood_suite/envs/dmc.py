@@ -116,7 +116,7 @@ class DMCEnv(OODEnv):
         # for bit against Environment.step, its step count and episode end included)
         dm, task, physics = self._dm, self._dm.task, self._physics
         command = self._command(action, values)
-        reward = 0.0
+        reward, discount = 0.0, None
         for _ in range(self.action_repeat):
             task.before_step(command, physics)
             physics.step(dm._n_sub_steps)
@@ -127,11 +127,11 @@ class DMCEnv(OODEnv):
                         else task.get_termination(physics))
             if discount is not None:   # the episode is over: dm_control's LAST step
                 dm._reset_next_step = True
-                self._obs = task.get_observation(physics)
-                terminated = bool(discount == 0.0)
-                return reward, terminated, not terminated, {}
+                break
         self._obs = task.get_observation(physics)
-        return reward, False, False, {}
+        over = discount is not None
+        terminated = bool(over and discount == 0.0)
+        return reward, terminated, over and not terminated, {}
 
     def _command(self, action: np.ndarray, values: list[float]) -> np.ndarray:
         """The actuator command: low + (a + 1) * 0.5 * span, elementwise in Python floats —
