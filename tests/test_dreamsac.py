@@ -106,16 +106,22 @@ def test_posterior_mean_is_softly_bounded():
     scale drifted to ~500 in pretraining and the Hamiltonian prior could not follow);
     inside the bound it is nearly the identity; post_bound=None is the unbounded mean."""
     b, t = 2, 3
-    for bound in (5.0, None):
+    emb = torch.randn(b, t, 16 * 8, generator=torch.Generator().manual_seed(0))
+
+    def posterior_mean(bound, shift):
         cfg = resolve_config({"preset": "tiny", "post_bound": bound})
+        torch.manual_seed(0)                     # the same weights for either bound
         dyn = SlotHamiltonianDynamics(16, 8, 2, cfg)
         with torch.no_grad():
-            dyn.post_net[-1].bias[: cfg["slot_dim"]] = 40.0     # a mean far out
-        emb = torch.randn(b, t, 16 * 8, generator=torch.Generator().manual_seed(0))
+            dyn.post_net[-1].bias[: cfg["slot_dim"]] = shift
         post, _ = dyn.observe(emb, torch.zeros(b, t, 2), torch.zeros(b, t, dtype=torch.bool))
-        m = post["mean"].abs().max()
-        assert (m < 5.0) if bound else (m > 30.0)
-    assert 5.0 * math.tanh(0.5 / 5.0) == pytest.approx(0.5, rel=4e-3)
+        return post["mean"].detach()
+
+    assert posterior_mean(5.0, 40.0).abs().max() < 5.0          # a mean far out
+    assert posterior_mean(None, 40.0).abs().max() > 30.0
+    small = posterior_mean(None, 0.0)
+    assert 0 < small.abs().max() < 1.0
+    assert torch.allclose(posterior_mean(5.0, 0.0), small, rtol=0.02, atol=1e-6)
 
 
 def test_sinusoidal_position_embedding():
