@@ -848,12 +848,14 @@ _RECORDED_UPDATES = {
     },
 }
 
+# recorded before version 6 bounded the posterior mean: these cases keep it unbounded
+_UNBOUNDED = {"post_bound": None}
 _UPDATE_CASES = {
-    "pretrain": ({}, PRETRAIN),
-    "pretrain_separable": ({"ham_separable": True}, PRETRAIN),
-    "scratch": ({}, SCRATCH),
-    "pretrain_chunked_sep": ({"ham_separable": True, "imag_chunk": 8, "imag_starts": 24},
-                             PRETRAIN),
+    "pretrain": (_UNBOUNDED, PRETRAIN),
+    "pretrain_separable": ({**_UNBOUNDED, "ham_separable": True}, PRETRAIN),
+    "scratch": (_UNBOUNDED, SCRATCH),
+    "pretrain_chunked_sep": ({**_UNBOUNDED, "ham_separable": True, "imag_chunk": 8,
+                              "imag_starts": 24}, PRETRAIN),
 }
 
 

@@ -71,8 +71,9 @@ class DreamSAC(DreamerAgent):
     # issue 14 — the augmentations' seeds come from a host generator (no device sync),
     # imagination draws its action noise for all starts at once and may run in chunks.
     # 5: the actor's entropy uses the exact log(1 − tanh²u) (its old 1e-6 floor let the
-    # actor saturate into a bang-bang policy; issue 17).
-    version = "5"
+    # actor saturate into a bang-bang policy; issue 17). 6: the posterior mean is softly
+    # bounded (post_bound = 5; unbounded, the world model diverged in pretraining).
+    version = "6"
 
     behavior_class = DreamSACBehavior
     resolve_config = staticmethod(resolve_config)

@@ -36,10 +36,11 @@ DEFAULTS.update({
     "resnet_width": 16, "resnet_stages": 2, "slot_in": 64,
     "num_slots": 6, "slot_dim": 128, "slot_iters": 3, "slot_mlp": 256,
     "min_std": 0.1,
-    # |posterior mean| < post_bound (a tanh); None: unbounded, as the paper states it.
-    # An option under test, not yet the default (BENCHMARK.md, "Budgets": the unbounded
-    # latents' scale drifts up in pretraining)
-    "post_bound": None,
+    # |posterior mean| < post_bound (a soft tanh bound; None: unbounded, as the paper
+    # states it). Not in the paper: unbounded, the latents' scale drifts up in reward-free
+    # pretraining until the Hamiltonian prior cannot follow and the KL diverges
+    # (BENCHMARK.md, "Budgets"); 5 is 50 posterior stds (min_std) per coordinate
+    "post_bound": 5.0,
     # --- Hamiltonian prior (§6.2, §7.2.2-3)
     "ham_width": 64, "ham_layers": 2, "ham_heads": 4, "ham_rbf": 8,
     "ham_separable": False, "spatial_dim": 3, "dt": 0.1,
