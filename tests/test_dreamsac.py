@@ -101,6 +101,18 @@ def test_tanh_entropy_is_exact_and_pulls_a_saturated_sample_back():
     assert torch.allclose(loc.grad, torch.tensor([[-2.0, 2.0]]), atol=1e-6)
 
 
+@pytest.mark.parametrize("bad", [0, -1.0, "5", True])
+def test_a_bad_post_bound_is_a_clear_error(bad):
+    with pytest.raises(ValueError, match="post_bound must be a positive number"):
+        resolve_config({"preset": "tiny", "post_bound": bad})
+
+
+def test_the_default_posterior_is_bounded():
+    """Version 6: unbounded, the posterior's scale diverged in pretraining (issue 17)."""
+    assert resolve_config({"preset": "small"})["post_bound"] == 5.0
+    assert resolve_config({"preset": "paper"})["post_bound"] == 5.0
+
+
 def test_posterior_mean_is_softly_bounded():
     """|posterior mean| < post_bound however large the MLP's output (unbounded, the latents'
     scale drifted to ~500 in pretraining and the Hamiltonian prior could not follow);

@@ -95,6 +95,11 @@ def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None =
     if out["intr_source"] not in INTR_SOURCES:
         raise ValueError(f"unknown intr_source {out['intr_source']!r}; "
                          f"expected one of {list(INTR_SOURCES)}")
+    bound = out["post_bound"]
+    if bound is not None and (isinstance(bound, bool) or not isinstance(bound, (int, float))
+                              or not bound > 0):
+        raise ValueError(f"post_bound must be a positive number or None (null), "
+                         f"got {bound!r}")
     if out["slot_dim"] % 2:
         raise ValueError("slot_dim must be even (q and p halves)")
     return out
