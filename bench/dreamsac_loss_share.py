@@ -1,0 +1,117 @@
+"""How much of DreamSAC's world-model gradient each loss term carries (issue 17).
+
+L_vr (the viewpoint InfoNCE, γ = 1) logged at chance, log(2K − 1), through whole
+pretraining runs. This measures why: the gradient each term of the world-model loss puts
+on the encoder (the ResNet trunk, which only the image's path and L_vr reach directly)
+and on the whole world model, one term at a time, on the same batch — 16 random-policy
+sequences of 32 frames of WalkerWalk Train — from the same initialisation (or from a
+saved agent, ``--checkpoint``). Each term is isolated by zeroing the others' scales in a
+fresh agent of the same seed, so every agent draws the same posterior samples.
+
+    MUJOCO_GL=egl python bench/dreamsac_loss_share.py [--checkpoint agent.pt]
+      -> bench/results/dreamsac_loss_share.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+#: each term and the config scales that isolate it
+TERMS = {"image": "image_scale", "cont": "cont_scale", "dyn": "beta_dyn",
+         "rep": "beta_rep", "vr": "vr_scale"}
+
+
+def random_batch(env, batch: int, length: int, seed: int) -> dict:
+    import numpy as np
+    env.action_space.seed(seed)
+    cols = {k: [] for k in ("obs", "action", "is_first")}
+    for e in range(batch):
+        obs, _ = env.reset(seed=seed + e)
+        seq = {"obs": [obs], "action": [np.zeros(env.action_space.shape, np.float32)],
+               "is_first": [True]}
+        for _ in range(length - 1):
+            action = env.action_space.sample()
+            obs, *_ = env.step(action)
+            seq["obs"].append(obs)
+            seq["action"].append(action)
+            seq["is_first"].append(False)
+        for k in cols:
+            cols[k].append(seq[k])
+    out = {k: np.array(v) for k, v in cols.items()}
+    out["action"] = out["action"].astype(np.float32)
+    out["is_terminal"] = np.zeros((batch, length), bool)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--env", default="OOD/WalkerWalk-Train-v0")
+    ap.add_argument("--preset", default="small")
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="agent settings (JSON values), e.g. post_bound=null")
+    ap.add_argument("--checkpoint", default=None, help="an agent saved by DreamSAC.save")
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--length", type=int, default=32)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default=os.path.join(HERE, "results", "dreamsac_loss_share.json"))
+    args = ap.parse_args()
+
+    import gymnasium as gym
+    import torch
+
+    import ood_suite  # noqa: F401  (registers the envs)
+    from agents.dreamer.world_model import preprocess
+    from agents.dreamsac.agent import DreamSAC
+    torch.set_num_threads(1)
+
+    env = gym.make(args.env)
+    data = preprocess(random_batch(env, args.batch, args.length, args.seed))
+    base = {"preset": args.preset,
+            **{k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}}
+
+    def norms(scales: dict) -> tuple[dict, dict]:
+        agent = DreamSAC(env.observation_space, env.action_space, {**base, **scales},
+                         seed=args.seed)
+        if args.checkpoint:
+            agent.load(args.checkpoint)
+        wm = agent.wm
+        loss, _, metrics = wm.loss(data, None)
+        groups = {"encoder": list(wm.encoder.parameters()), "world_model": list(wm.parameters())}
+        grads = torch.autograd.grad(loss, groups["world_model"], allow_unused=True)
+        by_param = {id(p): g for p, g in zip(groups["world_model"], grads)}
+        out = {name: float(torch.sqrt(sum((by_param[id(p)] ** 2).sum() for p in ps
+                                          if by_param[id(p)] is not None)))
+               for name, ps in groups.items()}
+        return out, {k: float(v) for k, v in metrics.items()}
+
+    rows, logged = {}, None
+    for term, key in TERMS.items():
+        zeroed = {other: 0.0 for other in TERMS.values() if other != key}
+        zeroed[key] = base.get(key, DreamSAC.resolve_config({"preset": args.preset})[key])
+        rows[term], metrics = norms(zeroed)
+        logged = logged or metrics
+        print(f"{term:6s} encoder grad norm {rows[term]['encoder']:10.4g}   "
+              f"world model {rows[term]['world_model']:10.4g}", flush=True)
+    total, logged = norms({})
+    rows["total"] = total
+    print(f"total  encoder grad norm {total['encoder']:10.4g}   world model "
+          f"{total['world_model']:10.4g}")
+    print("losses: " + ", ".join(f"{k} {logged[k]:.4g}" for k in
+                                 ("image_loss", "kl", "vr_loss", "model_loss") if k in logged))
+    share = rows["vr"]["encoder"] / max(total["encoder"], 1e-30)
+    print(f"L_vr's encoder gradient / the total's: {share:.4f}")
+    os.makedirs(os.path.dirname(args.json), exist_ok=True)
+    with open(args.json, "w") as f:
+        # no paths of this machine in the record: the checkpoint by its file name only
+        shown = {k: v for k, v in vars(args).items() if k != "json"}
+        shown["checkpoint"] = args.checkpoint and os.path.basename(args.checkpoint)
+        json.dump({"args": shown, "grad_norms": rows, "losses": logged,
+                   "vr_share_encoder": share}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
