@@ -306,8 +306,9 @@ def _grads(loss, params):
     return sum(0.0 if g is None else float(g.abs().sum()) for g in gs)
 
 
-def test_kl_stop_gradient_directions():
-    agent = tiny()
+@pytest.mark.parametrize("dyn_to_encoder", [False, True])
+def test_kl_stop_gradient_directions(dyn_to_encoder):
+    agent = tiny(dyn_to_encoder=dyn_to_encoder)
     wm = agent.wm
     data = preprocess(batch(), "cpu")
     post, prior, _ = wm.observe(data)
@@ -316,9 +317,11 @@ def test_kl_stop_gradient_directions():
     groups = wm.param_groups()
     ham = list(wm.dynamics.ham.parameters()) + list(wm.dynamics.prior_std.parameters())
     enc = groups["encoder"]
-    # DreamerV3's path (issue 15): L_dyn trains the prior and, through Z_{t-1}, the encoder
-    # (the old code detached Z_{t-1}: its gradient on the encoder was exactly 0)
-    assert _grads(dyn, ham) > 0 and _grads(dyn, enc) > 0
+    assert _grads(dyn, ham) > 0
+    if dyn_to_encoder:     # DreamerV3's path (issue 15): through Z_{t-1}, the encoder too
+        assert _grads(dyn, enc) > 0
+    else:                  # the default since version 7: L_dyn trains the prior only
+        assert _grads(dyn, enc) == 0.0
     assert _grads(rep, enc) > 0 and _grads(rep, ham) == 0.0      # L_rep trains the encoder
     assert _grads(dyn, list(wm.dynamics.ham.H.parameters())) > 0  # through ∂H (create_graph)
 
@@ -860,8 +863,9 @@ _RECORDED_UPDATES = {
     },
 }
 
-# recorded before version 6 bounded the posterior mean: these cases keep it unbounded
-_UNBOUNDED = {"post_bound": None}
+# recorded before version 6 bounded the posterior mean and version 7 detached Z_{t−1} in
+# L_dyn: these cases keep the settings they were recorded with
+_UNBOUNDED = {"post_bound": None, "dyn_to_encoder": True}
 _UPDATE_CASES = {
     "pretrain": (_UNBOUNDED, PRETRAIN),
     "pretrain_separable": ({**_UNBOUNDED, "ham_separable": True}, PRETRAIN),

@@ -72,8 +72,10 @@ class DreamSAC(DreamerAgent):
     # imagination draws its action noise for all starts at once and may run in chunks.
     # 5: the actor's entropy uses the exact log(1 − tanh²u) (its old 1e-6 floor let the
     # actor saturate into a bang-bang policy; issue 17). 6: the posterior mean is softly
-    # bounded (post_bound = 5; unbounded, the world model diverged in pretraining).
-    version = "6"
+    # bounded (post_bound = 5; unbounded, the world model diverged in pretraining). 7:
+    # L_dyn trains the prior only (dyn_to_encoder = False; through Z_{t−1} it collapsed
+    # the posterior to one point).
+    version = "7"
 
     behavior_class = DreamSACBehavior
     resolve_config = staticmethod(resolve_config)

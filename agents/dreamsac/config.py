@@ -41,6 +41,9 @@ DEFAULTS.update({
     # pretraining until the Hamiltonian prior cannot follow and the KL diverges
     # (BENCHMARK.md, "Budgets"); 5 is 50 posterior stds (min_std) per coordinate
     "post_bound": 5.0,
+    # L_dyn's gradient reaches the encoder through Z_{t−1} (DreamerV3's path) — off since
+    # version 7: it dominated the encoder's gradient and collapsed the posterior
+    "dyn_to_encoder": False,
     # --- Hamiltonian prior (§6.2, §7.2.2-3)
     "ham_width": 64, "ham_layers": 2, "ham_heads": 4, "ham_rbf": 8,
     "ham_separable": False, "spatial_dim": 3, "dt": 0.1,

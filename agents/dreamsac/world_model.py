@@ -24,10 +24,13 @@ the predicted mean. At an episode's first step the prior is N(0, I); at the firs
 of a replayed chunk that starts mid-episode (no previous Z is known) it is the detached
 posterior, so the KL terms are 0 there.
 In ``observe`` the prior of every step is computed from the posterior sample of the
-previous step, in one batched integrator call over B × T. DreamerV3's gradient path
-(Eq. 19): L_dyn = KL[sg(q_t) || p(· | Z_{t−1}, a_{t−1})] trains H_phi, g_phi and σ *and*,
-through Z_{t−1}, the encoder (it asks the previous latent to be predictive);
-L_rep = KL[q || sg(p)] trains the encoder only.
+previous step, in one batched integrator call over B × T. Gradient paths (Eq. 19):
+L_dyn = KL[sg(q_t) || p(· | sg(Z_{t−1}), a_{t−1})] trains H_phi, g_phi and σ only, and
+L_rep = KL[q || sg(p)] the encoder only. ``dyn_to_encoder=True`` lets L_dyn reach the
+encoder through Z_{t−1} too (DreamerV3's path, versions 4–6): over DreamSAC's 768
+continuous coordinates that gradient is ~30× the reconstruction's on the encoder at
+initialisation, and the posterior collapsed to one frame-independent point
+(bench/dreamsac_loss_share.py; BENCHMARK.md, "Budgets").
 """
 from __future__ import annotations
 
@@ -94,6 +97,7 @@ class SlotHamiltonianDynamics(nn.Module):
         self.deter_dim = cfg["deter"]
         self.min_std = cfg["min_std"]
         self.post_bound = cfg["post_bound"]
+        self.dyn_to_encoder = bool(cfg["dyn_to_encoder"])
         self.train_integrator = cfg["train_integrator"]
         self.imag_integrator = cfg["imag_integrator"]
         self.imag_noise = bool(cfg["imag_noise"])
@@ -247,9 +251,11 @@ class SlotHamiltonianDynamics(nn.Module):
             state = self._posterior(state, deter, (ks[i], vs[i]), sample=True)
             posts.append(state)
         post = {k: torch.stack([s[k] for s in posts], 1) for k in posts[0]}
-        # prior of every step from the previous posterior sample, batched over B×T; not
-        # detached: L_dyn reaches the encoder through Z_{t−1}, as in DreamerV3
+        # prior of every step from the previous posterior sample, batched over B×T;
+        # detached unless dyn_to_encoder: then L_dyn trains the prior only (module doc)
         prev_z = torch.cat([z0.unsqueeze(1), post["z"][:, :-1]], 1)
+        if not self.dyn_to_encoder:
+            prev_z = prev_z.detach()
         mean, std = self.prior_from(prev_z, prev_action)
         first = is_first.to(torch.bool).view(b, t, 1, 1)
         mean = torch.where(first, torch.zeros_like(mean), mean)
