@@ -2,10 +2,11 @@
 
 L_vr (the viewpoint InfoNCE, γ = 1) logged at chance, log(2K − 1), through whole
 pretraining runs. This measures why: the gradient each term of the world-model loss puts
-on the encoder (the ResNet trunk, which only the image's path and L_vr reach directly)
+on the encoder (the ResNet trunk, which every term reaches through the posterior)
 and on the whole world model, one term at a time, on the same batch — 16 random-policy
 sequences of 32 frames of WalkerWalk Train — from the same initialisation (or from a
-saved agent, ``--checkpoint``). Each term is isolated by zeroing the others' scales in a
+saved agent, ``--checkpoint``), and whether the posterior carries the frame at all
+(:func:`posterior_summary`). Each term is isolated by zeroing the others' scales in a
 fresh agent of the same seed, so every agent draws the same posterior samples.
 
     MUJOCO_GL=egl python bench/dreamsac_loss_share.py [--checkpoint agent.pt]
@@ -47,6 +48,37 @@ def random_batch(env, batch: int, length: int, seed: int) -> dict:
     return out
 
 
+def make_agent(config: dict, env, args):
+    from agents.dreamsac.agent import DreamSAC
+    agent = DreamSAC(env.observation_space, env.action_space, config, seed=args.seed)
+    if args.checkpoint:
+        agent.load(args.checkpoint)
+    return agent
+
+
+def posterior_summary(agent, data) -> dict:
+    """Whether the posterior carries the frame: its spread over the batch's sequences, its
+    move per frame, how much of it sits at the bound, its and the prior's std, and the
+    cosine similarity of single frames' embeddings (L_vr's input; 1 = indistinguishable)."""
+    import torch
+    import torch.nn.functional as F
+    dyn = agent.wm.dynamics
+    with torch.no_grad():
+        post, prior, _ = agent.wm.observe(data)
+        single = dyn.encode_frames(agent.wm.embed(data["image"][:, -1])).flatten(1)
+    mean = post["mean"]
+    unit = F.normalize(single, dim=-1)
+    cos = (unit @ unit.T)[~torch.eye(len(unit), dtype=torch.bool)]
+    bound = dyn.post_bound
+    return {"spread_over_batch": float(mean.std(0).mean()),
+            "move_per_frame": float((mean[:, 1:] - mean[:, :-1]).flatten(2).norm(dim=-1).mean()),
+            "norm": float(mean.flatten(2).norm(dim=-1).mean()),
+            "at_bound": float((mean.abs() > 0.98 * bound).float().mean()) if bound else 0.0,
+            "posterior_std": float(post["std"].mean()),
+            "prior_std": float(prior["std"][:, 1:].mean()),
+            "single_frame_cos": float(cos.mean())}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", default="OOD/WalkerWalk-Train-v0")
@@ -74,11 +106,7 @@ def main() -> None:
             **{k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}}
 
     def norms(scales: dict) -> tuple[dict, dict]:
-        agent = DreamSAC(env.observation_space, env.action_space, {**base, **scales},
-                         seed=args.seed)
-        if args.checkpoint:
-            agent.load(args.checkpoint)
-        wm = agent.wm
+        wm = make_agent({**base, **scales}, env, args).wm
         loss, _, metrics = wm.loss(data, None)
         groups = {"encoder": list(wm.encoder.parameters()), "world_model": list(wm.parameters())}
         grads = torch.autograd.grad(loss, groups["world_model"], allow_unused=True)
@@ -89,6 +117,8 @@ def main() -> None:
         return out, {k: float(v) for k, v in metrics.items()}
 
     rows, logged = {}, None
+    posterior = posterior_summary(make_agent(base, env, args), data)
+    print("posterior: " + ", ".join(f"{k} {v:.4g}" for k, v in posterior.items()))
     for term, key in TERMS.items():
         zeroed = {other: 0.0 for other in TERMS.values() if other != key}
         zeroed[key] = base.get(key, DreamSAC.resolve_config({"preset": args.preset})[key])
@@ -109,7 +139,7 @@ def main() -> None:
         # no paths of this machine in the record: the checkpoint by its file name only
         shown = {k: v for k, v in vars(args).items() if k != "json"}
         shown["checkpoint"] = args.checkpoint and os.path.basename(args.checkpoint)
-        json.dump({"args": shown, "grad_norms": rows, "losses": logged,
+        json.dump({"args": shown, "grad_norms": rows, "losses": logged, "posterior": posterior,
                    "vr_share_encoder": share}, f, indent=1)
 
 
