@@ -107,6 +107,13 @@ def test_a_bad_post_bound_is_a_clear_error(bad):
         resolve_config({"preset": "tiny", "post_bound": bad})
 
 
+@pytest.mark.parametrize("bad", ["false", 0, None])
+def test_dyn_to_encoder_must_be_a_bool(bad):
+    # bool("false") is True: a string would silently turn the gradient path on
+    with pytest.raises(ValueError, match="dyn_to_encoder must be true or false"):
+        resolve_config({"preset": "tiny", "dyn_to_encoder": bad})
+
+
 def test_the_default_posterior_is_bounded():
     """Version 6: unbounded, the posterior's scale diverged in pretraining (issue 17)."""
     assert resolve_config({"preset": "small"})["post_bound"] == 5.0

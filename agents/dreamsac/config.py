@@ -103,6 +103,8 @@ def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None =
                               or not bound > 0):
         raise ValueError(f"post_bound must be a positive number or None (null), "
                          f"got {bound!r}")
+    if not isinstance(out["dyn_to_encoder"], bool):
+        raise ValueError(f"dyn_to_encoder must be true or false, got {out['dyn_to_encoder']!r}")
     if out["slot_dim"] % 2:
         raise ValueError("slot_dim must be even (q and p halves)")
     return out

@@ -97,7 +97,7 @@ class SlotHamiltonianDynamics(nn.Module):
         self.deter_dim = cfg["deter"]
         self.min_std = cfg["min_std"]
         self.post_bound = cfg["post_bound"]
-        self.dyn_to_encoder = bool(cfg["dyn_to_encoder"])
+        self.dyn_to_encoder = cfg["dyn_to_encoder"]
         self.train_integrator = cfg["train_integrator"]
         self.imag_integrator = cfg["imag_integrator"]
         self.imag_noise = bool(cfg["imag_noise"])
