@@ -98,12 +98,16 @@ def main() -> None:
     import ood_suite  # noqa: F401  (registers the envs)
     from agents.dreamer.world_model import preprocess
     from agents.dreamsac.agent import DreamSAC
+    from ood_suite.evaluator.protocols import parse_overrides
     torch.set_num_threads(1)
 
+    try:                                            # before the rollout: a bad --set fails fast
+        base = {"preset": args.preset, **dict(parse_overrides(args.set))}
+        scale_of = DreamSAC.resolve_config(base)   # each term's own scale, kept when isolated
+    except ValueError as e:                         # ConfigError is one: a one-line error
+        ap.error(str(e))
     env = gym.make(args.env)
     data = preprocess(random_batch(env, args.batch, args.length, args.seed))
-    base = {"preset": args.preset,
-            **{k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}}
 
     def norms(scales: dict) -> tuple[dict, dict]:
         wm = make_agent({**base, **scales}, env, args).wm
@@ -121,7 +125,7 @@ def main() -> None:
     print("posterior: " + ", ".join(f"{k} {v:.4g}" for k, v in posterior.items()))
     for term, key in TERMS.items():
         zeroed = {other: 0.0 for other in TERMS.values() if other != key}
-        zeroed[key] = base.get(key, DreamSAC.resolve_config({"preset": args.preset})[key])
+        zeroed[key] = scale_of[key]
         rows[term], metrics = norms(zeroed)
         logged = logged or metrics
         print(f"{term:6s} encoder grad norm {rows[term]['encoder']:10.4g}   "
