@@ -120,6 +120,41 @@ def test_the_default_posterior_is_bounded():
     assert resolve_config({"preset": "paper"})["post_bound"] == 5.0
 
 
+@pytest.mark.parametrize("bad", [0.1, 0.05, "1", True])
+def test_a_bad_max_std_is_a_clear_error(bad):
+    with pytest.raises(ValueError, match="max_std must be a number above min_std"):
+        resolve_config({"preset": "tiny", "max_std": bad})
+
+
+def test_posterior_and_prior_stds_are_bounded():
+    """Version 8: std in [min_std, max_std] for the posterior and the prior however large
+    the heads' outputs (unbounded, L_dyn and L_rep widened each other until a sample was
+    mostly noise: std 4.9 against a spread of 0.35 over frames); max_std=None is the
+    unbounded softplus."""
+    b, t = 2, 3
+    emb = torch.randn(b, t, 16 * 8, generator=torch.Generator().manual_seed(0))
+
+    def stds(top, shift):
+        cfg = resolve_config({"preset": "tiny", "max_std": top})
+        torch.manual_seed(0)
+        dyn = SlotHamiltonianDynamics(16, 8, 2, cfg)
+        with torch.no_grad():
+            dyn.post_net[-1].bias[cfg["slot_dim"]:] = shift
+            dyn.prior_std.bias[:] = shift
+        post, prior = dyn.observe(emb, torch.zeros(b, t, 2),
+                                  torch.zeros(b, t, dtype=torch.bool))
+        return post["std"].detach(), prior["std"][:, 1:].detach()   # step 0: N(0, I)
+
+    for s in stds(1.0, 40.0):
+        assert s.max() <= 1.0 and s.max() > 0.99
+    for s in stds(1.0, -40.0):
+        assert s.min() >= 0.1 and s.min() < 0.11
+    for s in stds(None, 40.0):
+        assert s.max() > 30.0
+    assert resolve_config({"preset": "small"})["max_std"] == 1.0
+    assert resolve_config({"preset": "paper"})["max_std"] == 1.0
+
+
 def test_posterior_mean_is_softly_bounded():
     """|posterior mean| < post_bound however large the MLP's output (unbounded, the latents'
     scale drifted to ~500 in pretraining and the Hamiltonian prior could not follow);
@@ -140,7 +175,8 @@ def test_posterior_mean_is_softly_bounded():
     assert posterior_mean(None, 40.0).abs().max() > 30.0
     small = posterior_mean(None, 0.0)
     assert 0 < small.abs().max() < 1.0
-    assert torch.allclose(posterior_mean(5.0, 0.0), small, rtol=0.02, atol=1e-6)
+    # the first frame's (later frames also differ through the samples fed back into h_t)
+    assert torch.allclose(posterior_mean(5.0, 0.0)[:, 0], small[:, 0], rtol=0.02, atol=1e-6)
 
 
 def test_sinusoidal_position_embedding():
@@ -870,9 +906,9 @@ _RECORDED_UPDATES = {
     },
 }
 
-# recorded before version 6 bounded the posterior mean and version 7 detached Z_{t−1} in
-# L_dyn: these cases keep the settings they were recorded with
-_UNBOUNDED = {"post_bound": None, "dyn_to_encoder": True}
+# recorded before version 6 bounded the posterior mean, version 7 detached Z_{t−1} in
+# L_dyn and version 8 bounded the stds: these cases keep the settings they were recorded with
+_UNBOUNDED = {"post_bound": None, "dyn_to_encoder": True, "max_std": None}
 _UPDATE_CASES = {
     "pretrain": (_UNBOUNDED, PRETRAIN),
     "pretrain_separable": ({**_UNBOUNDED, "ham_separable": True}, PRETRAIN),

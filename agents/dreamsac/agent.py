@@ -74,8 +74,9 @@ class DreamSAC(DreamerAgent):
     # actor saturate into a bang-bang policy; issue 17). 6: the posterior mean is softly
     # bounded (post_bound = 5; unbounded, the world model diverged in pretraining). 7:
     # L_dyn trains the prior only (dyn_to_encoder = False; through Z_{t−1} it collapsed
-    # the posterior to one point).
-    version = "7"
+    # the posterior to one point). 8: the posterior's and prior's stds are bounded
+    # (max_std = 1; unbounded, they widened each other until samples were mostly noise).
+    version = "8"
 
     behavior_class = DreamSACBehavior
     resolve_config = staticmethod(resolve_config)

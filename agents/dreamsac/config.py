@@ -36,6 +36,12 @@ DEFAULTS.update({
     "resnet_width": 16, "resnet_stages": 2, "slot_in": 64,
     "num_slots": 6, "slot_dim": 128, "slot_iters": 3, "slot_mlp": 256,
     "min_std": 0.1,
+    # the posterior's and the prior's std lie in [min_std, max_std] (a sigmoid; None: min_std
+    # + softplus, unbounded above). Not in the paper: unbounded, L_dyn widens the prior to
+    # cover its error, L_rep widens the posterior to match, and over DreamSAC's 768
+    # continuous coordinates the samples became mostly noise (std 4.9 against a spread of
+    # 0.35 over frames at 5 000 pretraining steps, version 7; BENCHMARK.md, "Budgets")
+    "max_std": 1.0,
     # |posterior mean| < post_bound (a soft tanh bound; None: unbounded, as the paper
     # states it). Not in the paper: unbounded, the latents' scale drifts up in reward-free
     # pretraining until the Hamiltonian prior cannot follow and the KL diverges
@@ -103,6 +109,11 @@ def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None =
                               or not bound > 0):
         raise ValueError(f"post_bound must be a positive number or None (null), "
                          f"got {bound!r}")
+    top = out["max_std"]
+    if top is not None and (isinstance(top, bool) or not isinstance(top, (int, float))
+                            or not top > out["min_std"]):
+        raise ValueError(f"max_std must be a number above min_std ({out['min_std']}) or "
+                         f"None (null), got {top!r}")
     if not isinstance(out["dyn_to_encoder"], bool):
         raise ValueError(f"dyn_to_encoder must be true or false, got {out['dyn_to_encoder']!r}")
     if out["slot_dim"] % 2:

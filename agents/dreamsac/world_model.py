@@ -15,7 +15,7 @@ streams run on it unchanged. State (a dict, like the RSSM's):
 
 Posterior: h_t → SAVi predictor (a transformer block over the previous slots, plus a
 projection of h_t) → Slot Attention (3 rounds) on the trunk's features of x_t → per-slot MLP on
-[slot, h_t] → mean and std (softplus + min_std) of Z_t.
+[slot, h_t] → mean and std (in [min_std, max_std]) of Z_t.
 
 Prior: p_phi(Z_t | Z_{t-1}, a_{t-1}) = N(Φ(Z_{t-1}, a_{t-1}), σ(Φ)) with Φ one step of the
 Hamiltonian integrator (Euler in world-model training, ``train_integrator``; leapfrog in
@@ -95,7 +95,7 @@ class SlotHamiltonianDynamics(nn.Module):
         self.locations, self.loc_dim = locations, loc_dim
         self.action_dim = action_dim
         self.deter_dim = cfg["deter"]
-        self.min_std = cfg["min_std"]
+        self.min_std, self.max_std = cfg["min_std"], cfg["max_std"]
         self.post_bound = cfg["post_bound"]
         self.dyn_to_encoder = cfg["dyn_to_encoder"]
         self.train_integrator = cfg["train_integrator"]
@@ -174,7 +174,10 @@ class SlotHamiltonianDynamics(nn.Module):
         return mean + std * eps
 
     def _std(self, raw: torch.Tensor) -> torch.Tensor:
-        return F.softplus(raw + 0.5413) + self.min_std      # softplus(0.5413) = 1
+        if self.max_std is None:
+            return F.softplus(raw + 0.5413) + self.min_std      # softplus(0.5413) = 1
+        # bounded (config.py, max_std); the middle of the range at raw = 0
+        return self.min_std + (self.max_std - self.min_std) * torch.sigmoid(raw)
 
     def _recur(self, state: State, action: torch.Tensor) -> torch.Tensor:
         action = action / torch.clamp(action.abs(), min=1.0).detach()
