@@ -275,6 +275,21 @@ def test_default_config_per_budget_and_unknown_keys():
     assert resolve_config(cfg)["deter"] == PRESETS["tiny"]["deter"]
 
 
+@pytest.mark.parametrize("key, bad", [("deter", "256"), ("unimix", True),
+                                      ("free_bits", "1.0"), ("units", [256])])
+def test_an_override_of_another_kind_is_a_clear_error(key, bad):
+    # --set values are JSON: "256" is a string, true a bool — neither is a size
+    with pytest.raises(ValueError, match=f"'{key}' must be"):
+        resolve_config({"preset": "tiny", key: bad})
+
+
+def test_overrides_of_the_same_kind_pass():
+    # an integer where the default is a float (JSON's 0 for 0.0); null for a key whose
+    # default is null
+    cfg = resolve_config({"preset": "tiny", "unimix": 0, "layers": 1, "threads": 2})
+    assert (cfg["unimix"], cfg["layers"], cfg["threads"]) == (0, 1, 2)
+
+
 @pytest.mark.parametrize("phase", [SCRATCH, PRETRAIN])
 def test_dreamer_losses_fall_on_a_fixed_batch(phase):
     # learning rates 1e-3 so 50 updates move the losses well clear of noise (at the

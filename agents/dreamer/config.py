@@ -109,6 +109,35 @@ BUDGETS: dict[str, str] = {"smoke": "tiny", "cpu": "small", "paper": "paper"}
 DATA_KEYS = ("batch_size", "seq_len", "train_ratio")
 
 
+def _kind(value: Any) -> str | None:
+    """The JSON kind an override must keep: a number's may not be a bool or a string."""
+    if value is None:
+        return None
+    if isinstance(value, bool):
+        return "true or false"
+    if isinstance(value, (int, float)):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, (list, tuple)):
+        return "a list"
+    if isinstance(value, Mapping):
+        return "an object"
+    return None
+
+
+def _check_types(config: Mapping[str, Any], base: Mapping[str, Any], label: str) -> None:
+    """An override keeps its default's kind (``--set`` values are JSON: ``"5"`` is a
+    string, ``5`` and ``5.0`` numbers, ``true`` a bool); ``null`` is left to the key's own
+    checks, and a key whose default is ``null`` takes any value."""
+    for key, value in config.items():
+        want, got = _kind(base.get(key)), _kind(value)
+        if want is None or got is None or want == got:
+            continue
+        raise ValueError(f"{label} config {key!r} must be {want} (its default is "
+                         f"{base[key]!r}), got {value!r}")
+
+
 def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None = None, *,
                    defaults: Mapping[str, Any] | None = None,
                    presets: Mapping[str, Mapping[str, Any]] | None = None,
@@ -147,6 +176,7 @@ def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None =
                 del config[key]
     out = dict(defaults)
     out.update(presets[preset])
+    _check_types(config, out, label)
     out.update(config)
     out["preset"] = preset
     out["defaults_preset"] = preset

@@ -105,16 +105,15 @@ def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None =
         raise ValueError(f"unknown intr_source {out['intr_source']!r}; "
                          f"expected one of {list(INTR_SOURCES)}")
     bound = out["post_bound"]
-    if bound is not None and (isinstance(bound, bool) or not isinstance(bound, (int, float))
-                              or not bound > 0):
+    # kinds (a number, a bool) are the backbone's check; the ranges are these
+    if bound is not None and not bound > 0:
         raise ValueError(f"post_bound must be a positive number or None (null), "
                          f"got {bound!r}")
     top = out["max_std"]
-    if top is not None and (isinstance(top, bool) or not isinstance(top, (int, float))
-                            or not top > out["min_std"]):
+    if top is not None and not top > out["min_std"]:
         raise ValueError(f"max_std must be a number above min_std ({out['min_std']}) or "
                          f"None (null), got {top!r}")
-    if not isinstance(out["dyn_to_encoder"], bool):
+    if out["dyn_to_encoder"] is None:
         raise ValueError(f"dyn_to_encoder must be true or false, got {out['dyn_to_encoder']!r}")
     if out["slot_dim"] % 2:
         raise ValueError("slot_dim must be even (q and p halves)")
