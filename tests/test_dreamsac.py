@@ -18,7 +18,7 @@ from agents.dreamsac.config import PRESETS, resolve_config
 from agents.dreamsac.contrastive import info_nce
 from agents.dreamsac.encoder import ResNetTrunk, SlotAttention, sinusoidal_2d
 from agents.dreamsac.exploration import (AnnealedSymmetry, anneal_weight, scaled_t_anneal,
-                                         symmetry_reward)
+                                         real_symmetry_reward, symmetry_reward)
 from agents.dreamsac.world_model import SlotDecoder, SlotHamiltonianDynamics, gaussian_kl
 from agents.dreamer.world_model import preprocess
 from ood_suite.evaluator.agent import ADAPT_A, ADAPT_B, EVALUATE, PRETRAIN, SCRATCH
@@ -153,6 +153,33 @@ def test_posterior_and_prior_stds_are_bounded():
         assert s.max() > 30.0
     assert resolve_config({"preset": "small"})["max_std"] == 1.0
     assert resolve_config({"preset": "paper"})["max_std"] == 1.0
+    assert resolve_config({"preset": "small"})["prior_from_mean"] is True
+
+
+@pytest.mark.parametrize("from_mean", [True, False])
+def test_the_prior_flows_the_posterior_mean(from_mean):
+    """Version 9: the prior of Z_t is Φ of the posterior's mean of Z_{t−1}, imagination
+    starts from that mean and the real |ΔH| is taken between means (a Hamiltonian flow
+    keeps phase-space volume: fed samples, version 8's prior carried their noise into every
+    prediction, 374 of its 380 nats of KL). prior_from_mean=False is the sample, as before."""
+    b, t = 2, 4
+    g = torch.Generator().manual_seed(0)
+    emb, act = torch.randn(b, t, 16 * 8, generator=g), torch.randn(b, t, 2, generator=g)
+    cfg = resolve_config({"preset": "tiny", "prior_from_mean": from_mean})
+    torch.manual_seed(0)
+    dyn = SlotHamiltonianDynamics(16, 8, 2, cfg)
+    with torch.no_grad():
+        post, prior = dyn.observe(emb, act, torch.zeros(b, t, dtype=torch.bool))
+        src = post["mean"] if from_mean else post["z"]
+        assert not torch.allclose(post["mean"], post["z"])        # the sample differs
+        mean, std = dyn.prior_from(src[:, :-1], act[:, 1:])
+        assert torch.allclose(prior["mean"][:, 1:], mean, atol=1e-5)
+        assert torch.allclose(prior["std"][:, 1:], std, atol=1e-6)
+        start = dyn.imagine_start({k: v[:, 0] for k, v in post.items()})
+        assert torch.equal(start["z"], src[:, 0])
+        r, _ = real_symmetry_reward(dyn, post, torch.zeros(b, t, dtype=torch.bool))
+        energy = dyn.energy({**post, "z": src})
+        assert torch.allclose(r, (energy[:, 1:] - energy[:, :-1]).abs(), atol=1e-5)
 
 
 def test_posterior_mean_is_softly_bounded():
@@ -683,8 +710,8 @@ def test_intrinsic_reward_is_computed_on_real_transitions_and_learned_by_a_head(
     b["is_first"][0, 4] = True                      # an episode boundary inside a chunk
     data = preprocess(b, "cpu")
     ctx = _replay_ctx(agent, data)
-    with torch.no_grad():
-        energy = agent.wm.dynamics.energy(ctx.post)
+    with torch.no_grad():            # between the posterior means (version 9)
+        energy = agent.wm.dynamics.energy({**ctx.post, "z": ctx.post["mean"]})
     dh = (energy[:, 1:] - energy[:, :-1]).abs()
     valid = ~data["is_first"][:, 1:]
     m = stream.update(ctx)
@@ -907,8 +934,9 @@ _RECORDED_UPDATES = {
 }
 
 # recorded before version 6 bounded the posterior mean, version 7 detached Z_{t−1} in
-# L_dyn and version 8 bounded the stds: these cases keep the settings they were recorded with
-_UNBOUNDED = {"post_bound": None, "dyn_to_encoder": True, "max_std": None}
+# L_dyn, version 8 bounded the stds and version 9 flowed the posterior mean: these cases keep the settings they were recorded with
+_UNBOUNDED = {"post_bound": None, "dyn_to_encoder": True, "max_std": None,
+              "prior_from_mean": False}
 _UPDATE_CASES = {
     "pretrain": (_UNBOUNDED, PRETRAIN),
     "pretrain_separable": ({**_UNBOUNDED, "ham_separable": True}, PRETRAIN),

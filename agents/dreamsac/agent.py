@@ -76,7 +76,9 @@ class DreamSAC(DreamerAgent):
     # L_dyn trains the prior only (dyn_to_encoder = False; through Z_{t−1} it collapsed
     # the posterior to one point). 8: the posterior's and prior's stds are bounded
     # (max_std = 1; unbounded, they widened each other until samples were mostly noise).
-    version = "8"
+    # 9: the prior flows the posterior's mean, not its sample (prior_from_mean; a
+    # volume-keeping flow carried the sample's noise into every prediction).
+    version = "9"
 
     behavior_class = DreamSACBehavior
     resolve_config = staticmethod(resolve_config)

@@ -50,6 +50,12 @@ DEFAULTS.update({
     # L_dyn's gradient reaches the encoder through Z_{t−1} (DreamerV3's path) — off since
     # version 7: it dominated the encoder's gradient and collapsed the posterior
     "dyn_to_encoder": False,
+    # the prior flows the posterior's mean of Z_{t−1}, imagination starts from it and
+    # the real |ΔH| is taken between means (False: the sample, versions ≤ 8). A
+    # Hamiltonian flow keeps phase-space volume, so it cannot shrink a sample's noise:
+    # fed samples, version 8's prior carried it into every prediction (374 of its KL's
+    # 380 nats at 5 000 pretraining steps; from the mean, 6.8)
+    "prior_from_mean": True,
     # --- Hamiltonian prior (§6.2, §7.2.2-3)
     "ham_width": 64, "ham_layers": 2, "ham_heads": 4, "ham_rbf": 8,
     "ham_separable": False, "spatial_dim": 3, "dt": 0.1,
@@ -113,8 +119,9 @@ def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None =
     if top is not None and not top > out["min_std"]:
         raise ValueError(f"max_std must be a number above min_std ({out['min_std']}) or "
                          f"None (null), got {top!r}")
-    if out["dyn_to_encoder"] is None:
-        raise ValueError(f"dyn_to_encoder must be true or false, got {out['dyn_to_encoder']!r}")
+    for key in ("dyn_to_encoder", "prior_from_mean"):
+        if out[key] is None:
+            raise ValueError(f"{key} must be true or false, got None")
     if out["slot_dim"] % 2:
         raise ValueError("slot_dim must be even (q and p halves)")
     return out

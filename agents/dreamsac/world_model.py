@@ -23,8 +23,12 @@ imagination and open-loop prediction, ``imag_integrator``) and σ a per-coordina
 the predicted mean. At an episode's first step the prior is N(0, I); at the first step
 of a replayed chunk that starts mid-episode (no previous Z is known) it is the detached
 posterior, so the KL terms are 0 there.
-In ``observe`` the prior of every step is computed from the posterior sample of the
-previous step, in one batched integrator call over B × T. Gradient paths (Eq. 19):
+In ``observe`` the prior of every step is computed from the previous step's posterior
+mean (``prior_from_mean``; its sample in versions ≤ 8), in one batched integrator call
+over B × T: a Hamiltonian flow keeps phase-space volume, so it cannot shrink a sample's
+noise, and a prior fed samples carries that noise into every prediction. Imagination
+starts from the posterior mean for the same reason; the decoder and the heads still see
+samples (the reparameterised path that trains the std). Gradient paths (Eq. 19):
 L_dyn = KL[sg(q_t) || p(· | sg(Z_{t−1}), a_{t−1})] trains H_phi, g_phi and σ only, and
 L_rep = KL[q || sg(p)] the encoder only. ``dyn_to_encoder=True`` lets L_dyn reach the
 encoder through Z_{t−1} too (DreamerV3's path, versions 4–6): over DreamSAC's 768
@@ -98,6 +102,7 @@ class SlotHamiltonianDynamics(nn.Module):
         self.min_std, self.max_std = cfg["min_std"], cfg["max_std"]
         self.post_bound = cfg["post_bound"]
         self.dyn_to_encoder = cfg["dyn_to_encoder"]
+        self.prior_from_mean = cfg["prior_from_mean"]
         self.train_integrator = cfg["train_integrator"]
         self.imag_integrator = cfg["imag_integrator"]
         self.imag_noise = bool(cfg["imag_noise"])
@@ -247,16 +252,18 @@ class SlotHamiltonianDynamics(nn.Module):
         k_all, v_all = self.slot_attn.keys_values(self._locs(embed))    # all frames at once
         ks, vs = k_all.unbind(1), v_all.unbind(1)     # one backward for all t (not T selects)
         posts = []
-        z0 = state["z"]
+        key = "mean" if self.prior_from_mean else "z"
+        z0 = state[key]
         for i in range(t):
             state, act = self._reset(state, prev_action[:, i], is_first[:, i], first_steps[i])
             deter = self._recur(state, act)
             state = self._posterior(state, deter, (ks[i], vs[i]), sample=True)
             posts.append(state)
         post = {k: torch.stack([s[k] for s in posts], 1) for k in posts[0]}
-        # prior of every step from the previous posterior sample, batched over B×T;
-        # detached unless dyn_to_encoder: then L_dyn trains the prior only (module doc)
-        prev_z = torch.cat([z0.unsqueeze(1), post["z"][:, :-1]], 1)
+        # prior of every step from the previous posterior (its mean, or with
+        # prior_from_mean=False its sample), batched over B×T; detached unless
+        # dyn_to_encoder: then L_dyn trains the prior only (module doc)
+        prev_z = torch.cat([z0.unsqueeze(1), post[key][:, :-1]], 1)
         if not self.dyn_to_encoder:
             prev_z = prev_z.detach()
         mean, std = self.prior_from(prev_z, prev_action)
@@ -284,7 +291,11 @@ class SlotHamiltonianDynamics(nn.Module):
     @full_precision
     def imagine_start(self, state: State) -> State:
         """Imagination's start states, with the leapfrog cache at their q (computed here
-        instead of in the first step, so the start state holds its potential too)."""
+        instead of in the first step, so the start state holds its potential too). With
+        ``prior_from_mean`` imagination starts from the posterior's mean, the point the
+        prior was trained to flow."""
+        if self.prior_from_mean:
+            state = {**state, "z": state["mean"]}
         if not self._carries_cache(self.imag_integrator):
             return state
         q = state["z"][..., :self.d]
