@@ -59,13 +59,20 @@ def make_agent(config: dict, env, args):
 def posterior_summary(agent, data) -> dict:
     """Whether the posterior carries the frame: its spread over the batch's sequences, its
     move per frame, how much of it sits at the bound, its and the prior's std, and the
-    cosine similarity of single frames' embeddings (L_vr's input; 1 = indistinguishable)."""
+    cosine similarity of single frames' embeddings (L_vr's input; 1 = indistinguishable);
+    and the KL per step of the prior computed from the previous posterior's sample and
+    from its mean (what of the KL is the sample's noise carried by the prior)."""
     import torch
     import torch.nn.functional as F
+    from agents.dreamsac.world_model import gaussian_kl
     dyn = agent.wm.dynamics
     with torch.no_grad():
         post, prior, _ = agent.wm.observe(data)
         single = dyn.encode_frames(agent.wm.embed(data["image"][:, -1])).flatten(1)
+        act = data["prev_action"][:, 1:]
+        kl_from = {src: float(gaussian_kl(post["mean"][:, 1:], post["std"][:, 1:],
+                                          *dyn.prior_from(post[key][:, :-1], act)).mean())
+                   for src, key in (("sample", "z"), ("mean", "mean"))}
     mean = post["mean"]
     unit = F.normalize(single, dim=-1)
     cos = (unit @ unit.T)[~torch.eye(len(unit), dtype=torch.bool)]
@@ -76,7 +83,8 @@ def posterior_summary(agent, data) -> dict:
             "at_bound": float((mean.abs() > 0.98 * bound).float().mean()) if bound else 0.0,
             "posterior_std": float(post["std"].mean()),
             "prior_std": float(prior["std"][:, 1:].mean()),
-            "single_frame_cos": float(cos.mean())}
+            "single_frame_cos": float(cos.mean()),
+            "kl_prior_from_sample": kl_from["sample"], "kl_prior_from_mean": kl_from["mean"]}
 
 
 def main() -> None:
