@@ -261,6 +261,9 @@ def test_corrupt_results_file_is_a_clear_error(tmp_path, capsys):
     (["--agent", "random"], "no env"),
     (["--agent", "random", "--suite", "nosuch"], "unknown suite"),
     (["results", "--results", "/nonexistent/r.sqlite"], "no results file"),
+    # an agent's own value checks, at planning time (prepare_config), not as a failed job
+    (["--agent", "dreamerv3", "--env", ENV_A, "--set", 'deter="256"'], "'deter' must be"),
+    (["--agent", "dreamsac", "--env", ENV_A, "--set", "max_std=0.05"], "max_std must be"),
 ])
 def test_bad_input_is_one_line_and_exit_code_2(argv, needle, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

@@ -124,6 +124,14 @@ class DreamerAgent(Agent):
         return {k: v for k, v in cls.resolve_config(None, budget).items()
                 if k not in AGENT_FIELDS}
 
+    @classmethod
+    def prepare_config(cls, config: Mapping[str, Any]) -> dict[str, Any]:
+        """The job's config, unchanged, once ``resolve_config`` accepts it: a bad value
+        (``--set max_std=0.05``, ``deter="256"``) is then a usage error while the grid is
+        planned, not a failed job after others have run."""
+        cls.resolve_config(config)
+        return dict(config)
+
     def __init__(self, observation_space: gym.Space, action_space: gym.spaces.Box,
                  config: Mapping[str, Any] | None = None, seed: int = 0):
         cfg = self.resolve_config(config)
