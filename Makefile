@@ -48,10 +48,11 @@ demo: demo-weights install
 	@echo "== return per agent and env: mean ± std over $(DEMO_EPISODES) episodes; a shift's % of Train is the OOD gap =="
 	$(BIN)/python scripts/demo_table.py $(DEMO_RESULTS) --weights $(DEMO_WEIGHTS)
 
-# The whole pipeline at the smoke budget (pretrain -> adapt -> evaluate, learning included).
+# The whole pipeline at the smoke budget (pretrain -> adapt -> evaluate, learning included);
+# --no-archive: every job runs here, none is taken from the committed results/smoke/.
 demo-pipeline: install
 	$(BIN)/ood-suite list
-	$(BIN)/ood-eval --agent dreamsac random --env OOD/ReacherHard-Train-v0 OOD/ReacherHard-UnseenView-v0 --budget smoke --seeds 0 1
+	$(BIN)/ood-eval --agent dreamsac random --env OOD/ReacherHard-Train-v0 OOD/ReacherHard-UnseenView-v0 --budget smoke --seeds 0 1 --no-archive
 	$(BIN)/ood-eval results
 
 .PHONY: install test demo demo-weights demo-pipeline
