@@ -93,10 +93,8 @@ def real_symmetry_reward(dynamics, post: dict, is_first: torch.Tensor
     """|H(Z_{t+1}) − H(Z_t)| between consecutive posterior latents of a replayed batch
     ``[B, T, ...]`` → (reward ``[B, T−1]`` for arriving at t+1, validity mask ``[B, T−1]``:
     0 where t+1 starts an episode, so no transition leads to it)."""
-    if getattr(dynamics, "prior_from_mean", False):     # the state's, not its noise's
-        post = {**post, "z": post["mean"]}
-    with torch.no_grad():
-        energy = dynamics.energy(post).float()
+    with torch.no_grad():           # H of the point the prior flows, not of a sample's noise
+        energy = dynamics.energy(dynamics.flow_state(post)).float()
     valid = (~is_first[:, 1:].to(torch.bool)).to(energy.dtype)
     return (energy[:, 1:] - energy[:, :-1]).abs() * valid, valid
 

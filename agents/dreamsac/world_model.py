@@ -252,8 +252,7 @@ class SlotHamiltonianDynamics(nn.Module):
         k_all, v_all = self.slot_attn.keys_values(self._locs(embed))    # all frames at once
         ks, vs = k_all.unbind(1), v_all.unbind(1)     # one backward for all t (not T selects)
         posts = []
-        key = "mean" if self.prior_from_mean else "z"
-        z0 = state[key]
+        z0 = self.flow_state(state)["z"]
         for i in range(t):
             state, act = self._reset(state, prev_action[:, i], is_first[:, i], first_steps[i])
             deter = self._recur(state, act)
@@ -263,7 +262,7 @@ class SlotHamiltonianDynamics(nn.Module):
         # prior of every step from the previous posterior (its mean, or with
         # prior_from_mean=False its sample), batched over B×T; detached unless
         # dyn_to_encoder: then L_dyn trains the prior only (module doc)
-        prev_z = torch.cat([z0.unsqueeze(1), post[key][:, :-1]], 1)
+        prev_z = torch.cat([z0.unsqueeze(1), self.flow_state(post)["z"][:, :-1]], 1)
         if not self.dyn_to_encoder:
             prev_z = prev_z.detach()
         mean, std = self.prior_from(prev_z, prev_action)
@@ -288,14 +287,18 @@ class SlotHamiltonianDynamics(nn.Module):
         computes at its end point is valid at the next step's start."""
         return integrator == "leapfrog" and self.ham.separable and not self.imag_noise
 
+    def flow_state(self, state: State) -> State:
+        """The state with Z the point the prior flows: the posterior's mean with
+        ``prior_from_mean`` (imagination's start, the real |ΔH|), else unchanged."""
+        return {**state, "z": state["mean"]} if self.prior_from_mean else state
+
     @full_precision
     def imagine_start(self, state: State) -> State:
         """Imagination's start states, with the leapfrog cache at their q (computed here
         instead of in the first step, so the start state holds its potential too). With
         ``prior_from_mean`` imagination starts from the posterior's mean, the point the
         prior was trained to flow."""
-        if self.prior_from_mean:
-            state = {**state, "z": state["mean"]}
+        state = self.flow_state(state)
         if not self._carries_cache(self.imag_integrator):
             return state
         q = state["z"][..., :self.d]
