@@ -415,6 +415,20 @@ def test_a_job_key_moves_with_the_stages_it_runs_not_with_the_others():
     assert key("evaluate", ("eval_episodes", 3)) != key("evaluate")
 
 
+def test_a_job_that_learns_nothing_is_keyed_without_the_learning_fields():
+    # a new train ratio or learning rate must not re-key the random floor's scores; what
+    # its evaluation reads (episodes, their cap, the envs run at once) still does
+    def key(protocol, *over):
+        return resolve(JobRequest("random", ENV_A, protocol, "smoke", 0, tuple(over))).config_hash
+    learning = (("train_ratio", 64.0), ("lr_world_model", 1e-3), ("batch_size", 3),
+                ("prefill", 7), ("grad_clip", 5.0))
+    assert key("evaluate", *learning) == key("evaluate")
+    for read in (("eval_episodes", 3), ("episode_steps", 50), ("num_envs", 2)):
+        assert key("evaluate", read) != key("evaluate"), read
+    for field in learning:
+        assert key("oracle", field) != key("oracle"), field
+
+
 def test_config_hash_ignores_new_defaults_and_where_a_job_runs():
     # a key hashes departures from the agent's defaults: an agent that gains a setting
     # whose default keeps its behaviour (or device="auto") keeps its stored results' keys

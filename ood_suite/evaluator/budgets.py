@@ -56,6 +56,10 @@ FIELDS: dict[str, Field] = {
 PROTOCOL_FIELDS = tuple(k for k, f in FIELDS.items() if f.kind == "protocol")
 RUNTIME_FIELDS = tuple(k for k, f in FIELDS.items() if f.kind == "runtime")
 AGENT_FIELDS = tuple(k for k, f in FIELDS.items() if f.kind == "agent")
+#: fields only a learning phase reads: an evaluation reads the protocol fields and
+#: num_envs (how many episodes run at once, which orders the agent's draws)
+LEARNING_FIELDS = tuple(k for k, f in FIELDS.items()
+                        if f.kind in ("train", "agent") and k != "num_envs")
 
 # The budgets side by side, one row per field (FIELDS' order), one column per budget:
 # - smoke: CI, a whole pretrain -> adapt -> evaluate job in about a minute on 2 cores with

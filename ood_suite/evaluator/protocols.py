@@ -206,11 +206,16 @@ def hashed_config(config: Mapping[str, Any],
 def config_hash(agent_cls: type, budget: str, config: Mapping[str, Any],
                 stages: list[Mapping[str, Any]], target: str) -> str:
     """A job's key from what it computes: its config against the agent's defaults for the
-    budget, its stages and the agent's import path (archived rows are re-keyed with it,
+    budget (without the learning fields where no stage learns), its stages and the
+    agent's import path (archived rows are re-keyed with it,
     so a change of this rule never strands a committed result)."""
     defaults = resolve_config(agent_cls, budget, prepare=False)
-    return digest({"config": hashed_config(config, defaults), "stages": list(stages),
-                   "agent_target": target})
+    hashed = hashed_config(config, defaults)
+    if all(s["phase"] == EVALUATE for s in stages):
+        # no learning stage: the budget's learning fields cannot move the result, so a
+        # new train ratio or learning rate does not re-key the random floor's scores
+        hashed = {k: v for k, v in hashed.items() if k not in B.LEARNING_FIELDS}
+    return digest({"config": hashed, "stages": list(stages), "agent_target": target})
 
 
 def digest(obj: Any, n: int = 16) -> str:
