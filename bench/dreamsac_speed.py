@@ -14,9 +14,12 @@ the same imagination starts and horizon; process CPU time and wall time, medians
 - profile: torch.profiler over one DreamSAC pretraining update, the top operators and the
   backbone's scopes.
 
-    python bench/dreamsac_speed.py [--preset small] [--rounds 3] [--threads 2]
+    python bench/dreamsac_speed.py [--preset small] [--rounds 3] [--threads 2] [--set KEY=JSON ...]
 
-Writes bench/results/dreamsac_speed.json and bench/results/dreamsac_speed_profile.txt.
+``--set`` overrides a config key of every agent (``--set batch_size=4``: the `paper` preset's
+widths at a batch this CPU runs in minutes), ``--sac-set`` one of DreamSAC alone
+(``--sac-set ham_separable=true``). Writes ``--out`` (default
+bench/results/dreamsac_speed.json) and its profile beside it (``<out>_profile.txt``).
 """
 from __future__ import annotations
 
@@ -43,11 +46,30 @@ OBS = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
 ACT = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)   # walker-sized action
 
 
+#: config overrides of every agent made (``--set``), and of DreamSAC alone (``--sac-set``)
+OVERRIDES: dict = {}
+SAC_OVERRIDES: dict = {}
+
+
 def make(kind: str, preset: str, **over):
     from agents.dreamer.agent import DreamerV3, DreamerV3RND
     from agents.dreamsac.agent import DreamSAC
     cls = {"dreamsac": DreamSAC, "dreamerv3": DreamerV3, "dreamerv3-rnd": DreamerV3RND}[kind]
-    return cls(OBS, ACT, {"preset": preset, **over}, seed=0)
+    own = SAC_OVERRIDES if kind == "dreamsac" else {}
+    return cls(OBS, ACT, {"preset": preset, **OVERRIDES, **own, **over}, seed=0)
+
+
+def parse_set(items) -> dict:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set wants KEY=JSON, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise SystemExit(f"--set {key}: {value!r} is not JSON") from None
+    return out
 
 
 def batch_for(cfg: dict, seed: int = 0, reward: bool = True) -> dict:
@@ -111,8 +133,10 @@ def _hwm_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def _mem_child(kind, preset, threads, q):
+def _mem_child(kind, preset, threads, q, overrides, sac_overrides):
     torch.set_num_threads(threads)
+    OVERRIDES.update(overrides)
+    SAC_OVERRIDES.update(sac_overrides)
     from ood_suite.evaluator.agent import PRETRAIN
     import agents.dreamsac.agent  # noqa: F401 - libraries loaded before the baseline
     base = _hwm_mb()
@@ -128,7 +152,8 @@ def _mem_child(kind, preset, threads, q):
 def peak_memory(kind, preset, threads):
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=_mem_child, args=(kind, preset, threads, q))
+    p = ctx.Process(target=_mem_child, args=(kind, preset, threads, q, OVERRIDES,
+                                                 SAC_OVERRIDES))
     p.start()
     out = q.get()
     p.join()
@@ -140,11 +165,17 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="small")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
+                    help="config overrides of every agent, e.g. batch_size=4")
+    ap.add_argument("--sac-set", nargs="*", default=[], metavar="KEY=JSON",
+                    help="config overrides of DreamSAC alone, e.g. ham_separable=true")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--memory-only", action="store_true",
                     help="measure peak memory only and merge it into an existing --out")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "dreamsac_speed.json"))
     args = ap.parse_args(argv)
+    OVERRIDES.update(parse_set(args.set))
+    SAC_OVERRIDES.update(parse_set(args.sac_set))
     torch.set_num_threads(args.threads)
     from ood_suite.evaluator.agent import PRETRAIN, SCRATCH
     if args.memory_only:
@@ -162,7 +193,9 @@ def main(argv=None) -> int:
 
     pairs = {"pretrain": [("dreamsac", PRETRAIN), ("dreamerv3-rnd", PRETRAIN)],
              "scratch": [("dreamsac", SCRATCH), ("dreamerv3", SCRATCH)]}
-    res: dict = {"preset": args.preset, "threads": args.threads, "rounds": args.rounds,
+    res: dict = {"preset": args.preset, "overrides": OVERRIDES,
+                 "dreamsac_overrides": SAC_OVERRIDES, "threads": args.threads,
+                 "rounds": args.rounds,
                  "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
                  "loadavg_start": os.getloadavg()[0]}
     agents = {f"{k}/{ph}": setup(k, args.preset, ph) for group in pairs.values() for k, ph in group}
@@ -213,8 +246,9 @@ def main(argv=None) -> int:
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         a.train(batches["dreamsac/pretrain"])
     table = prof.key_averages().table(sort_by="cpu_time_total", row_limit=40)
-    with open(os.path.join(HERE, "results", "dreamsac_speed_profile.txt"), "w") as f:
-        f.write(f"# DreamSAC pretraining update, preset {args.preset}, {args.threads} threads\n")
+    with open(os.path.splitext(args.out)[0] + "_profile.txt", "w") as f:
+        f.write(f"# DreamSAC pretraining update, preset {args.preset} {OVERRIDES or ''}, "
+                f"{args.threads} threads\n")
         f.write(table)
     scopes = {e.key: round(e.cpu_time_total / 1000, 1) for e in prof.key_averages()
               if e.key.startswith(("dreamer/", "behavior/", "dreamsac/"))}
