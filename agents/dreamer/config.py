@@ -91,7 +91,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     "small": {
         "depth": 16, "deter": 256, "hidden": 256, "stoch": 32, "classes": 32,
-        "units": 256, "layers": 2, "batch_size": 16, "seq_len": 32, "train_ratio": 32,
+        "units": 256, "layers": 2, "batch_size": 16, "seq_len": 32, "train_ratio": 64,
         "rnd_depth": 8, "rnd_dim": 64, "icm_dim": 64, "p2e_members": 5, "p2e_units": 256,
         "p2e_layers": 2, "imag_starts": 256,
     },

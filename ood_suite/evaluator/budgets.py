@@ -67,9 +67,10 @@ LEARNING_FIELDS = tuple(k for k, f in FIELDS.items()
 # - cpu: one job in at most 2 h on one core with one torch thread (measured: BENCHMARK.md,
 #   "Budgets"): 2e4 env steps of interaction, 1e4 reward-free + 1e4 adaptation, the
 #   oracle's equal to both; batch and train ratio of the agents' `small` preset (16 x 32,
-#   32). Its ~1e3 updates are a few hundredth of the paper's, so it takes DreamerV2's DMC
-#   learning rates (world model 3e-4, actor-critic 8e-5): at Table 7's, the same job
-#   learned too little (measured side by side, BENCHMARK.md).
+#   64: ~940 updates a phase; at 32, DreamerV3+RND's zero-shot Train score was 46.4 against
+#   97.5 at 64, measured side by side, BENCHMARK.md). Its ~2e3 updates are a few hundredth
+#   of the paper's, so it takes DreamerV2's DMC learning rates (world model 3e-4,
+#   actor-critic 8e-5): at Table 7's, the same job learned too little (BENCHMARK.md).
 # - paper: supplementary Table 7: 2e6 pretraining + 5e5 adaptation steps, batch 50,
 #   sequence 64, lr 1e-4 (world model) / 3e-5 (actor-critic), clip 100; 1e-5 dynamics
 #   fine-tuning in mode B (Algorithm 1). Not in Table 7 and chosen here: train ratio 512,
@@ -87,7 +88,7 @@ _TABLE: dict[str, tuple[Any, ...]] = {
     "num_envs":             (1,       2,       4),
     "batch_size":           (4,       16,      50),
     "seq_len":              (16,      32,      64),
-    "train_ratio":          (8.0,     32.0,    512.0),
+    "train_ratio":          (8.0,     64.0,    512.0),
     "prefill":              (200,     2500,    2500),
     "replay_capacity":      (5000,    50_000,  1_000_000),
     "lr_world_model":       (1e-4,    3e-4,    1e-4),
