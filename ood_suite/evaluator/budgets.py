@@ -68,8 +68,8 @@ LEARNING_FIELDS = tuple(k for k, f in FIELDS.items()
 #   "Budgets"): 2e4 env steps of interaction, 1e4 reward-free + 1e4 adaptation, the
 #   oracle's equal to both; batch and train ratio of the agents' `small` preset (16 x 32,
 #   64: ~940 updates a phase; at 32, DreamerV3+RND's zero-shot Train score was 46.4 against
-#   97.5 at 64, measured side by side, BENCHMARK.md). Its ~2e3 updates are a few hundredth
-#   of the paper's, so it takes DreamerV2's DMC learning rates (world model 3e-4,
+#   97.5 at 64, measured side by side, BENCHMARK.md). Its ~2e3 updates are ~1/200 of the
+#   paper's, so it takes DreamerV2's DMC learning rates (world model 3e-4,
 #   actor-critic 8e-5): at Table 7's, the same job learned too little (BENCHMARK.md).
 # - paper: supplementary Table 7: 2e6 pretraining + 5e5 adaptation steps, batch 50,
 #   sequence 64, lr 1e-4 (world model) / 3e-5 (actor-critic), clip 100; 1e-5 dynamics

@@ -207,8 +207,8 @@ def config_hash(agent_cls: type, budget: str, config: Mapping[str, Any],
                 stages: list[Mapping[str, Any]], target: str) -> str:
     """A job's key from what it computes: its config against the agent's defaults for the
     budget (without the learning fields where no stage learns), its stages and the
-    agent's import path (archived rows are re-keyed with it,
-    so a change of this rule never strands a committed result)."""
+    agent's import path (archived rows are re-keyed with it, so a change of this rule
+    never strands a committed result)."""
     defaults = resolve_config(agent_cls, budget, prepare=False)
     hashed = hashed_config(config, defaults)
     if all(s["phase"] == EVALUATE for s in stages):
