@@ -129,9 +129,9 @@ def step_parts(agent) -> dict[str, dict]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="small")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="config overrides of every agent, e.g. batch_size=4")
-    ap.add_argument("--sac-set", nargs="*", default=[], metavar="KEY=JSON",
+    ap.add_argument("--sac-set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="config overrides of DreamSAC alone, e.g. ham_separable=true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)

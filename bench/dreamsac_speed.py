@@ -14,7 +14,7 @@ the same imagination starts and horizon; process CPU time and wall time, medians
 - profile: torch.profiler over one DreamSAC pretraining update, the top operators and the
   backbone's scopes.
 
-    python bench/dreamsac_speed.py [--preset small] [--rounds 3] [--threads 2] [--set KEY=JSON ...]
+    python bench/dreamsac_speed.py [--preset small] [--rounds 3] [--threads 2] [--set KEY=VALUE ...]
 
 ``--set`` overrides a config key of every agent (``--set batch_size=4``: the `paper` preset's
 widths at a batch this CPU runs in minutes), ``--sac-set`` one of DreamSAC alone
@@ -60,16 +60,13 @@ def make(kind: str, preset: str, **over):
 
 
 def parse_set(items) -> dict:
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"--set wants KEY=JSON, got {item!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            raise SystemExit(f"--set {key}: {value!r} is not JSON") from None
-    return out
+    """``--set`` items as ``ood-eval --set`` reads them (protocols.parse_overrides); the
+    agent's config check then rejects a value of the wrong kind."""
+    from ood_suite.evaluator.protocols import ConfigError, parse_overrides
+    try:
+        return dict(parse_overrides(items))
+    except ConfigError as e:
+        raise SystemExit(str(e)) from None
 
 
 def batch_for(cfg: dict, seed: int = 0, reward: bool = True) -> dict:
@@ -165,9 +162,9 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="small")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="config overrides of every agent, e.g. batch_size=4")
-    ap.add_argument("--sac-set", nargs="*", default=[], metavar="KEY=JSON",
+    ap.add_argument("--sac-set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="config overrides of DreamSAC alone, e.g. ham_separable=true")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--memory-only", action="store_true",
@@ -247,7 +244,8 @@ def main(argv=None) -> int:
         a.train(batches["dreamsac/pretrain"])
     table = prof.key_averages().table(sort_by="cpu_time_total", row_limit=40)
     with open(os.path.splitext(args.out)[0] + "_profile.txt", "w") as f:
-        f.write(f"# DreamSAC pretraining update, preset {args.preset} {OVERRIDES or ''}, "
+        f.write(f"# DreamSAC pretraining update, preset {args.preset} "
+                f"{ {**OVERRIDES, **SAC_OVERRIDES} or ''}, "
                 f"{args.threads} threads\n")
         f.write(table)
     scopes = {e.key: round(e.cpu_time_total / 1000, 1) for e in prof.key_averages()
