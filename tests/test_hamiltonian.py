@@ -345,3 +345,79 @@ def test_dynamics_module_api():
         get_integrator("rk4")
     with pytest.raises(ValueError):
         HamiltonianDynamics(action_dim=1, integrator="midpoint")
+
+
+# ------------------------------------------------------------------ V's derivative as a first-order graph
+
+def _derivatives(H, q, w, params):
+    """V, ∂V/∂q — from ``potential_and_grad`` where H has it, else from the integrators'
+    create_graph path — and the gradients of a loss on both with respect to q and V's
+    parameters (the second derivatives imagination needs)."""
+    from agents.dreamsac.integrators import _dH_dq_and_value
+    q = q.clone().requires_grad_(True)
+    if hasattr(H, "potential_and_grad"):
+        v, d = H.potential_and_grad(q)
+    else:
+        d, v = _dH_dq_and_value(H, q, None, True)
+    grads = torch.autograd.grad((d * w).sum() + v.sum(), [q] + params)
+    return [v, d, *grads]
+
+
+def _plain(H):
+    """The same H without potential_and_grad: autograd's double-backward path."""
+    return Separable(H.kinetic, H.potential, H.kinetic_grad)
+
+
+@pytest.mark.parametrize("lead", [(5,), (2, 3)])
+def test_potential_and_grad_matches_autograds_double_backward(lead):
+    H = SeparableHamiltonian(layers=2, width=32)
+    q, _ = random_slots(batch=math.prod(lead))
+    q = q.reshape(*lead, 6, 64)
+    w = torch.randn_like(q)
+    params = list(H.V.parameters())
+    got, want = _derivatives(H, q, w, params), _derivatives(_plain(H), q, w, params)
+    # the integrators take the first-order path where it is compiled, and only there
+    from agents.dreamsac.integrators import _dH_dq_and_value
+    calls = []
+    real = H.potential_and_grad
+    H.potential_and_grad = lambda x: calls.append(x) or real(x)
+    _dH_dq_and_value(H, q, None, True)
+    H.compile_potential = True
+    _dH_dq_and_value(H, q, None, True)
+    _dH_dq_and_value(H, q, None, False)                  # no graph wanted: plain autograd
+    assert len(calls) == 1
+    assert got[0].shape == lead and got[1].shape == q.shape
+    for a, b in zip(got, want):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6), float((a - b).abs().max())
+    assert float(got[2].abs().sum()) > 0 and float(got[3].abs().sum()) > 0
+
+
+def test_compiled_potential_matches_eager(monkeypatch):
+    """compile_potential: the graph torch.compile captures (dynamo and AOTAutograd; the
+    ``aot_eager`` backend here, so the test does not wait for C++ kernels) gives the
+    eager values and second derivatives."""
+    real = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, backend="aot_eager", **kw))
+    eager = SeparableHamiltonian(layers=1, width=16, n_rbf=4)
+    compiled = SeparableHamiltonian(layers=1, width=16, n_rbf=4, compile=True)
+    compiled.load_state_dict(eager.state_dict())
+    q, _ = random_slots(batch=4)
+    w = torch.randn_like(q)
+    got = _derivatives(compiled, q, w, list(compiled.V.parameters()))
+    want = _derivatives(eager, q, w, list(eager.V.parameters()))
+    for a, b in zip(got, want):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6), float((a - b).abs().max())
+
+
+def test_a_failed_compile_falls_back_to_eager_with_a_warning(monkeypatch):
+    def broken(fn, **kw):
+        def call(*args):
+            raise RuntimeError("no C++ compiler\nmore detail")
+        return call
+    monkeypatch.setattr(torch, "compile", broken)
+    H = SeparableHamiltonian(layers=1, width=16, n_rbf=4, compile=True)
+    q, _ = random_slots(batch=2)
+    with pytest.warns(UserWarning, match="failed .RuntimeError: no C\\+\\+ compiler.; running it eager"):
+        v, d = H.potential_and_grad(q)
+    v2, d2 = SeparableHamiltonian.potential_and_grad(H, q)       # now eager, no new warning
+    assert torch.allclose(v, H.potential(q)) and torch.equal(d, d2)

@@ -77,8 +77,10 @@ class DreamSAC(DreamerAgent):
     # the posterior to one point). 8: the posterior's and prior's stds are bounded
     # (max_std = 1; unbounded, they widened each other until samples were mostly noise).
     # 9: the prior flows the posterior's mean, not its sample (prior_from_mean; a
-    # volume-keeping flow carried the sample's noise into every prediction).
-    version = "9"
+    # volume-keeping flow carried the sample's noise into every prediction). 10: the
+    # `small` preset compiles V's derivative (compile_potential; the same numbers to
+    # float rounding, in other kernels).
+    version = "10"
 
     behavior_class = DreamSACBehavior
     resolve_config = staticmethod(resolve_config)

@@ -60,6 +60,10 @@ DEFAULTS.update({
     "ham_width": 64, "ham_layers": 2, "ham_heads": 4, "ham_rbf": 8,
     "ham_separable": False, "spatial_dim": 3, "dt": 0.1,
     "train_integrator": "euler", "imag_integrator": "leapfrog",
+    # torch.compile of a separable H's V and ∂V/∂q (hamiltonian.py, potential_and_grad):
+    # the same values, in fewer, fused kernels (bench/README.md, "Compiling V's
+    # derivative"); its compile cache is on disk (torch's), so a job pays it once
+    "compile_potential": False,
     "imag_noise": False,          # imagination follows the prior mean (the integrator)
     # --- losses (§7.1, Table 7); beta_dyn / beta_rep / free_bits are the backbone's
     "vr_scale": 1.0, "tau": 0.07, "vr_frames": None,   # None: batch_size frames
@@ -86,7 +90,7 @@ _SMALL.update({"resnet_width": 16, "resnet_stages": 2, "slot_in": 64, "num_slots
                "slot_dim": 128, "slot_iters": 3, "slot_mlp": 128, "ham_width": 32,
                "ham_layers": 1, "ham_heads": 4, "ham_rbf": 8, "ham_separable": True,
                "ac_units": 256, "ac_layers": 2, "vr_frames": 16, "imag_chunk": None,
-               "checkpoint_encoder": False})
+               "checkpoint_encoder": False, "compile_potential": True})
 _PAPER = dict(base.PRESETS["paper"])
 _PAPER.update({"resnet_width": 64, "resnet_stages": 2, "slot_in": 128, "num_slots": 6,
                "slot_dim": 128, "slot_iters": 3, "slot_mlp": 256, "ham_width": 128,

@@ -42,6 +42,7 @@ equivariant: the actions are exactly what breaks the symmetry (§6.1).
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Optional
 
 import torch
@@ -267,7 +268,8 @@ class SeparableHamiltonian(nn.Module):
     acrobot's, is not separable and can only be approximated.
     """
 
-    def __init__(self, slot_dim: int = 64, spatial_dim: int = SPATIAL_DIM, **kw):
+    def __init__(self, slot_dim: int = 64, spatial_dim: int = SPATIAL_DIM,
+                 compile: bool = False, **kw):
         super().__init__()
         self.spatial_dim = spatial_dim
         self.V = InvariantEnergyNet(slot_dim, spatial_dim, use_momentum=False, **kw)
@@ -276,6 +278,9 @@ class SeparableHamiltonian(nn.Module):
         self.c = nn.Parameter(torch.full((n_scalar,), unit))
         self.L_off = nn.Parameter(torch.zeros(n_scalar, n_scalar))   # strictly lower part used
         self.c_v = nn.Parameter(torch.tensor(unit))
+        # the integrators take ∂V/∂q (with its graph) from potential_and_grad, compiled
+        self.compile_potential = compile
+        self._potential_and_grad = None       # built on first use
 
     def inverse_mass(self) -> Tensor:
         L = torch.tril(self.L_off, -1) + torch.diag(nn.functional.softplus(self.c))
@@ -296,8 +301,52 @@ class SeparableHamiltonian(nn.Module):
     def potential(self, q: Tensor) -> Tensor:
         return self.V(q)
 
+    def potential_and_grad(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """(V(q), ∂V/∂q) as one first-order graph of plain ops: torch.func's transform of
+        V, so whatever differentiates the result afterwards (the world-model loss through
+        the prior, the actor through imagination) needs no double backward — and
+        torch.compile can take the whole of it (``compile_potential``). The same values
+        as V and its autograd derivative with ``create_graph``, to float rounding. The
+        integrators use it when ``compile_potential`` is set: uncompiled, autograd's
+        double backward is the faster way to the same numbers."""
+        if self._potential_and_grad is None:
+            self._potential_and_grad = _compiled(_potential_and_grad, self.compile_potential)
+        lead = q.shape[:-2]
+        v, d = self._potential_and_grad(self.V, q.reshape(-1, *q.shape[-2:]))
+        return v.reshape(lead), d.reshape(q.shape)
+
     def forward(self, q: Tensor, p: Tensor) -> Tensor:
         return self.kinetic(p) + self.potential(q)
+
+
+def _potential_and_grad(V: nn.Module, q: Tensor) -> tuple[Tensor, Tensor]:
+    def total(x: Tensor) -> tuple[Tensor, Tensor]:
+        v = V(x)
+        return v.sum(), v          # each batch element's V depends on its own q only
+    d, v = torch.func.grad(total, has_aux=True)(q.float())
+    return v, d
+
+
+def _compiled(fn, compile: bool):
+    """``fn`` under torch.compile, or ``fn`` itself. A compile that fails (no C++
+    compiler, an unsupported backend) falls back to eager once, with a warning, instead
+    of stopping a training job: the values are the same either way."""
+    if not compile:
+        return fn
+    compiled = torch.compile(fn)
+    state = {"fn": compiled}
+
+    def call(*args):
+        if state["fn"] is fn:
+            return fn(*args)
+        try:
+            return state["fn"](*args)
+        except Exception as e:          # noqa: BLE001 - any backend failure; eager re-raises real errors
+            warnings.warn(f"torch.compile of the potential's derivative failed ({type(e).__name__}: "
+                          f"{str(e).splitlines()[0] if str(e) else ''}); running it eager")
+            state["fn"] = fn
+            return fn(*args)
+    return call
 
 
 class InputMatrixNet(nn.Module):
@@ -333,12 +382,16 @@ class HamiltonianDynamics(nn.Module):
     """
 
     def __init__(self, action_dim: int, slot_dim: int = 64, spatial_dim: int = SPATIAL_DIM,
-                 separable: bool = False, integrator: str = "euler", dt: float = 0.1, **net_kw):
+                 separable: bool = False, integrator: str = "euler", dt: float = 0.1,
+                 compile_potential: bool = False, **net_kw):
         super().__init__()
         _int.get_integrator(integrator)  # validate early
         self.integrator, self.dt, self.separable = integrator, dt, separable
-        cls = SeparableHamiltonian if separable else InvariantHamiltonian
-        self.H = cls(slot_dim, spatial_dim, **net_kw)
+        if separable:
+            self.H = SeparableHamiltonian(slot_dim, spatial_dim, compile=compile_potential,
+                                          **net_kw)
+        else:
+            self.H = InvariantHamiltonian(slot_dim, spatial_dim, **net_kw)
         self.g = InputMatrixNet(slot_dim, action_dim)
 
     def energy(self, q: Tensor, p: Tensor) -> Tensor:

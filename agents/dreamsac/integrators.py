@@ -24,7 +24,10 @@ Conventions
   ``create_graph=True`` (world-model training, and the actor's imagination): the
   derivatives stay differentiable, so a loss on the next state reaches H's parameters
   and the earlier states and actions (second derivatives: Hessian-vector products in the
-  backward). Keep this part eager: torch.compile does not support double backward.
+  backward). Autograd's ``create_graph`` makes that a double backward, which
+  torch.compile does not support; an H with ``compile_potential`` set (the separable
+  H_phi's option) gives V and ∂V/∂q from its ``potential_and_grad(q)`` instead: a
+  first-order graph (torch.func's transform), compiled.
   Both work under ``torch.no_grad()``: grad mode is switched on locally, for the
   derivative only.
 - Separable H: any object with ``kinetic(p)`` and ``potential(q)``, and optionally an
@@ -130,6 +133,11 @@ def _dH_dq(H, q: Tensor, p: Tensor, create_graph: bool) -> Tensor:
 def _dH_dq_and_value(H, q: Tensor, p: Tensor, create_graph: bool) -> tuple[Tensor, Tensor]:
     """(∂H/∂q, the energy differentiated: V(q) if H is separable, else H(q, p))."""
     _tick()
+    if create_graph and getattr(H, "compile_potential", False):
+        # a first-order graph of V's derivative, compiled (SeparableHamiltonian's); eager,
+        # autograd's double backward below is the faster of the two (bench/README.md)
+        v, d = H.potential_and_grad(q)
+        return d, v
     with torch.enable_grad():
         qi = _leaf(q, create_graph)
         pi = p if create_graph or p is None else p.detach()

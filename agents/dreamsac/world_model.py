@@ -129,7 +129,7 @@ class SlotHamiltonianDynamics(nn.Module):
             action_dim, slot_dim=self.d, spatial_dim=cfg["spatial_dim"],
             separable=cfg["ham_separable"], integrator=self.train_integrator, dt=cfg["dt"],
             width=cfg["ham_width"], layers=cfg["ham_layers"], heads=cfg["ham_heads"],
-            n_rbf=cfg["ham_rbf"])
+            n_rbf=cfg["ham_rbf"], compile_potential=cfg["compile_potential"])
         self.prior_std = nn.Linear(S, S)
         nn.init.zeros_(self.prior_std.weight)
         nn.init.zeros_(self.prior_std.bias)
