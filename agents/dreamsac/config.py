@@ -84,7 +84,7 @@ _TINY.update({"resnet_width": 8, "resnet_stages": 2, "slot_in": 16, "num_slots":
               "slot_dim": 16, "slot_iters": 3, "slot_mlp": 16, "ham_width": 16,
               "ham_layers": 1, "ham_heads": 2, "ham_rbf": 4, "ham_separable": False,
               "ac_units": 16, "ac_layers": 1, "vr_frames": 4, "imag_chunk": None,
-              "checkpoint_encoder": False})
+              "checkpoint_encoder": False, "compile_potential": False})
 _SMALL = dict(base.PRESETS["small"])
 _SMALL.update({"resnet_width": 16, "resnet_stages": 2, "slot_in": 64, "num_slots": 6,
                "slot_dim": 128, "slot_iters": 3, "slot_mlp": 128, "ham_width": 32,
@@ -97,7 +97,7 @@ _PAPER.update({"resnet_width": 64, "resnet_stages": 2, "slot_in": 128, "num_slot
                "ham_layers": 4, "ham_heads": 4, "ham_rbf": 16, "ham_separable": False,
                "ac_units": 256,
                "ac_layers": 4, "vr_frames": 50, "imag_chunk": 128,
-               "checkpoint_encoder": True})
+               "checkpoint_encoder": True, "compile_potential": False})
 PRESETS: dict[str, dict[str, Any]] = {"tiny": _TINY, "small": _SMALL, "paper": _PAPER}
 BUDGETS = dict(base.BUDGETS)
 
