@@ -26,26 +26,11 @@ TERMS = {"image": "image_scale", "cont": "cont_scale", "dyn": "beta_dyn",
          "rep": "beta_rep", "vr": "vr_scale"}
 
 
-def random_batch(env, batch: int, length: int, seed: int) -> dict:
-    import numpy as np
-    env.action_space.seed(seed)
-    cols = {k: [] for k in ("obs", "action", "is_first")}
-    for e in range(batch):
-        obs, _ = env.reset(seed=seed + e)
-        seq = {"obs": [obs], "action": [np.zeros(env.action_space.shape, np.float32)],
-               "is_first": [True]}
-        for _ in range(length - 1):
-            action = env.action_space.sample()
-            obs, *_ = env.step(action)
-            seq["obs"].append(obs)
-            seq["action"].append(action)
-            seq["is_first"].append(False)
-        for k in cols:
-            cols[k].append(seq[k])
-    out = {k: np.array(v) for k, v in cols.items()}
-    out["action"] = out["action"].astype(np.float32)
-    out["is_terminal"] = np.zeros((batch, length), bool)
-    return out
+def random_batch(env_id: str, batch: int, length: int, seed: int) -> dict:
+    """``batch`` random-policy sequences of ``length`` frames from their episodes' start,
+    in the agent contract's layout (``action[t]`` taken at ``obs[t]``)."""
+    from world_model_learning import held_out_batch, random_episodes
+    return held_out_batch(random_episodes(env_id, batch, length, seed), length, 0)
 
 
 def make_agent(config: dict, env, args):
@@ -115,7 +100,7 @@ def main() -> None:
     except ValueError as e:                         # ConfigError is one: a one-line error
         ap.error(str(e))
     env = gym.make(args.env)
-    data = preprocess(random_batch(env, args.batch, args.length, args.seed))
+    data = preprocess(random_batch(args.env, args.batch, args.length, args.seed))
 
     def norms(scales: dict) -> tuple[dict, dict]:
         wm = make_agent({**base, **scales}, env, args).wm

@@ -1,0 +1,254 @@
+"""Does a world model learn the frames in the `cpu` budget's number of updates? (issue 17)
+
+DreamSAC's zero-shot agent scores below random on WalkerWalk while DreamerV3+RND, with
+the same budget, data pipeline and backbone, scores 2.6× random. This separates the
+world model from everything else: both agents' world models alone (no actor, no
+exploration stream) are trained, update by update in turn, on the *same* batches drawn
+from one fixed set of random-policy episodes, and measured every ``--eval-every``
+updates on held-out episodes:
+
+- ``recon``: the image loss (squared error summed over pixels, the training loss's
+  term) of the decoder on the posterior, beside ``mean_image``: the loss of predicting
+  every frame as the held-out set's mean frame. A model that carries the frame is far
+  below it;
+- ``open_loop``: the image loss of frames predicted open loop ``1 … --horizon`` steps
+  ahead from a posterior with the real actions (the dynamics' imagination step, what the
+  actor learns in; DreamSAC's leapfrog), beside ``hold``: the start state's own
+  reconstruction used for every later frame ("nothing moves"). A prior that predicts is
+  below ``hold``. For DreamSAC also ``open_loop_train_integrator``: the same with the
+  integrator its prior is trained with (Euler).
+
+``--load AGENT=PATH`` starts an agent from a saved one; ``--updates 0`` then only
+measures it (a job's pretrained world model, e.g. from its stage cache).
+
+    MUJOCO_GL=egl OMP_NUM_THREADS=1 python bench/world_model_learning.py --updates 300 \\
+        --eval-every 50 --episodes 6 --episode-length 400 --held-out 2 \\
+        --out bench/results/world_model_learning.json
+    MUJOCO_GL=egl OMP_NUM_THREADS=1 python bench/world_model_learning.py --updates 0 \\
+        --agents dreamerv3-rnd --load dreamerv3-rnd=runs/…/cache/<key>/agent --out …
+
+Writes the JSON (every evaluation of every agent) and, beside it, a PNG of the curves.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+AGENTS = ("dreamsac", "dreamerv3-rnd")
+
+
+def random_episodes(env_id: str, episodes: int, length: int, seed: int) -> list[dict]:
+    """``episodes`` random-policy episodes of ``length`` frames in the agent contract's
+    layout: ``action[t]`` is the action taken at ``obs[t]`` (evaluator/agent.py)."""
+    import gymnasium as gym
+    import numpy as np
+    import ood_suite  # noqa: F401  (registers the envs)
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    out = []
+    for e in range(episodes):
+        obs, _ = env.reset(seed=seed + e)
+        frames, actions = [obs], []
+        for _ in range(length - 1):
+            actions.append(env.action_space.sample())
+            obs, *_ = env.step(actions[-1])
+            frames.append(obs)
+        actions.append(np.zeros_like(actions[-1]))        # the last frame's: never read
+        out.append({"obs": np.stack(frames), "action": np.stack(actions).astype(np.float32)})
+    env.close()
+    return out
+
+
+def sample_batch(episodes: list[dict], batch: int, length: int, rng) -> dict:
+    """``batch`` chunks of ``length`` frames at random offsets (``is_first`` at an
+    episode's start only, as the replay gives them)."""
+    import numpy as np
+    rows = {"obs": [], "action": [], "is_first": []}
+    for _ in range(batch):
+        ep = episodes[rng.integers(len(episodes))]
+        start = int(rng.integers(len(ep["obs"]) - length + 1))
+        rows["obs"].append(ep["obs"][start:start + length])
+        rows["action"].append(ep["action"][start:start + length])
+        first = np.zeros(length, bool)
+        first[0] = start == 0
+        rows["is_first"].append(first)
+    out = {k: np.stack(v) for k, v in rows.items()}
+    out["is_terminal"] = np.zeros(out["is_first"].shape, bool)
+    return out
+
+
+def held_out_batch(episodes: list[dict], length: int, start: int) -> dict:
+    import numpy as np
+    out = {"obs": np.stack([ep["obs"][start:start + length] for ep in episodes]),
+           "action": np.stack([ep["action"][start:start + length] for ep in episodes])}
+    out["is_first"] = np.zeros(out["obs"].shape[:2], bool)
+    out["is_first"][:, 0] = start == 0
+    out["is_terminal"] = np.zeros(out["is_first"].shape, bool)
+    return out
+
+
+def evaluate(agent, data: dict, context: int, horizon: int) -> dict:
+    """``recon``, ``mean_image``, and per step ahead ``open_loop`` and ``hold``."""
+    import torch
+    wm, dyn = agent.wm, agent.wm.dynamics
+    image = data["image"]
+
+    def loss(feat, target):
+        recon = wm.decoder(feat.reshape(-1, feat.shape[-1])).reshape(target.shape)
+        return ((recon - target) ** 2).sum((-1, -2, -3)).mean()
+
+    with torch.no_grad():
+        post, _, _ = wm.observe(data)
+        mean_frame = image.mean((0, 1), keepdim=True)
+        row = {"recon": float(loss(dyn.feat(post), image)),
+               "mean_image": float(((mean_frame - image) ** 2).sum((-1, -2, -3)).mean())}
+        start = {k: v[:, context - 1] for k, v in post.items()}
+        hold_feat = dyn.feat(start)
+        steps = {"open_loop": getattr(dyn, "imagine_step", dyn.img_step)}
+        if hasattr(dyn, "train_integrator"):       # DreamSAC: also the integrator it trains
+            steps["open_loop_train_integrator"] = (
+                lambda s, a: dyn.img_step(s, a, dyn.train_integrator))
+        for key, step in steps.items():
+            state = getattr(dyn, "imagine_start", lambda s: s)(start)
+            row[key] = []
+            for k in range(1, horizon + 1):
+                # action[t] is taken at frame t: frame context-1+k follows action context-2+k
+                state = step(state, data["action"][:, context - 2 + k])
+                row[key].append(float(loss(dyn.feat(state), image[:, context - 1 + k])))
+        row["hold"] = [float(loss(hold_feat, image[:, context - 1 + k]))
+                       for k in range(1, horizon + 1)]
+    return row
+
+
+def build(name: str, space, action_space, preset: str, seed: int):
+    from ood_suite.evaluator.agent import PRETRAIN
+    if name == "dreamsac":
+        from agents.dreamsac.agent import DreamSAC as cls
+    else:
+        from agents.dreamer.agent import DreamerV3RND as cls
+    agent = cls(space, action_space, {"preset": preset}, seed=seed)
+    agent.begin_phase(PRETRAIN)
+    return agent
+
+
+def plot(rows: dict, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for name, evals in rows.items():
+        ups = [e["updates"] for e in evals]
+        line, = axes[0].plot(ups, [e["recon"] for e in evals], marker="o", label=name)
+        gain = [sum(h - o for o, h in zip(e["open_loop"], e["hold"])) / len(e["hold"])
+                for e in evals]
+        axes[1].plot(ups, gain, marker="o", color=line.get_color(), label=name)
+    axes[0].plot(ups, [e["mean_image"] for e in evals], "k--", label="mean frame")
+    axes[0].set(xlabel="world-model updates", ylabel="held-out image loss (sum sq.)",
+                title="reconstruction from the posterior", yscale="log")
+    axes[1].axhline(0, color="k", ls="--", lw=1)
+    axes[1].set(xlabel="world-model updates", ylabel="hold − open loop (mean over steps)",
+                title="open-loop prediction beyond 'nothing moves'")
+    for ax in axes:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--env", default="OOD/WalkerWalk-Train-v0")
+    ap.add_argument("--agents", nargs="+", default=list(AGENTS), choices=AGENTS)
+    ap.add_argument("--preset", default="small")
+    ap.add_argument("--updates", type=int, default=300)
+    ap.add_argument("--eval-every", type=int, default=50)
+    ap.add_argument("--episodes", type=int, default=8, help="training episodes")
+    ap.add_argument("--episode-length", type=int, default=500)
+    ap.add_argument("--held-out", type=int, default=4, help="held-out episodes")
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--length", type=int, default=32)
+    ap.add_argument("--context", type=int, default=16, help="frames observed before open loop")
+    ap.add_argument("--horizon", type=int, default=15, help="imagination's horizon")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--load", nargs="+", default=[], metavar="AGENT=PATH",
+                    help="start an agent from a saved one (a job's checkpoint or stage-cache "
+                         "'agent' file); with --updates 0, only measure it")
+    ap.add_argument("--out", default=os.path.join(HERE, "results", "world_model_learning.json"))
+    args = ap.parse_args()
+    loads = dict(item.split("=", 1) for item in args.load)
+    if set(loads) - set(args.agents):
+        ap.error(f"--load names an agent not in --agents: {sorted(set(loads) - set(args.agents))}")
+    if args.context < 2 or args.context + args.horizon > args.episode_length:
+        ap.error("need 2 <= --context and --context + --horizon <= --episode-length")
+
+    import gymnasium as gym
+    import numpy as np
+    import torch
+    import ood_suite  # noqa: F401
+    from agents.dreamer.runtime import autocast
+    from agents.dreamer.world_model import preprocess
+    from ood_suite.evaluator.agent import PRETRAIN
+    torch.set_num_threads(1)
+
+    t0 = time.time()
+    train = (random_episodes(args.env, args.episodes, args.episode_length, args.seed)
+             if args.updates else [])
+    held = random_episodes(args.env, args.held_out, args.episode_length, args.seed + 10_000)
+    print(f"{len(train)} + {len(held)} random episodes in {time.time() - t0:.0f} s", flush=True)
+    env = gym.make(args.env)
+    agents = {n: build(n, env.observation_space, env.action_space, args.preset, args.seed)
+              for n in args.agents}
+    for n, path in loads.items():
+        agents[n].load(path)
+        agents[n].begin_phase(PRETRAIN)
+    # held-out chunks: from the episode start (the walker upright) and from the middle
+    checks = [held_out_batch(held, args.context + args.horizon, s)
+              for s in (0, args.episode_length // 2)]
+    rng = np.random.default_rng(args.seed)
+    rows: dict[str, list] = {n: [] for n in agents}
+    seconds = {n: 0.0 for n in agents}
+
+    def measure(updates: int) -> None:
+        for n, agent in agents.items():
+            evals = [evaluate(agent, preprocess(b, agent.device), args.context, args.horizon)
+                     for b in checks]
+            row = {k: (float(np.mean([e[k] for e in evals])) if k in ("recon", "mean_image")
+                       else np.mean([e[k] for e in evals], 0).tolist()) for k in evals[0]}
+            row.update(updates=updates, seconds_per_update=seconds[n] / max(updates, 1))
+            rows[n].append(row)
+            gain = np.mean(np.array(row["hold"]) - np.array(row["open_loop"]))
+            print(f"{n:14s} {updates:5d} updates: recon {row['recon']:7.1f} (mean frame "
+                  f"{row['mean_image']:6.1f}), open loop {np.mean(row['open_loop']):7.1f} "
+                  f"vs hold {np.mean(row['hold']):7.1f} (gain {gain:+.1f}); "
+                  f"{row['seconds_per_update']:.2f} s/update"
+                  + (f"; open loop with the training integrator "
+                     f"{np.mean(row['open_loop_train_integrator']):7.1f}"
+                     if "open_loop_train_integrator" in row else ""), flush=True)
+
+    measure(agents[next(iter(loads))].updates if loads and not args.updates else 0)
+    for u in range(1, args.updates + 1):
+        batch = sample_batch(train, args.batch, args.length, rng)
+        for n, agent in agents.items():        # the same batch for each, in turn
+            start = time.perf_counter()
+            with autocast(agent.device, agent.precision):
+                agent._train_world_model(preprocess(batch, agent.device), PRETRAIN, {})
+            seconds[n] += time.perf_counter() - start
+        if u % args.eval_every == 0 or u == args.updates:
+            measure(u)
+    shown = dict(vars(args))        # no paths of this machine in the record: the last two parts
+    shown["load"] = [f"{n}={os.path.join(*Path(p).parts[-2:])}" for n, p in loads.items()]
+    out = {"args": shown, "torch": torch.__version__, "agents": rows}
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(out, f, indent=1)
+    plot(rows, os.path.splitext(args.out)[0] + ".png")
+    print("wrote", args.out)
+
+
+if __name__ == "__main__":
+    main()
