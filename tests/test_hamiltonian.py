@@ -4,6 +4,7 @@ Fast and seeded. The analytic systems run through the same integrator functions 
 learned model.
 """
 import math
+import warnings
 
 import pytest
 import torch
@@ -396,14 +397,21 @@ def test_compiled_potential_matches_eager(monkeypatch):
     """compile_potential: the graph torch.compile captures (dynamo and AOTAutograd; the
     ``aot_eager`` backend here, so the test does not wait for C++ kernels) gives the
     eager values and second derivatives."""
+    from agents.dreamsac import hamiltonian
     real = torch.compile
     monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, backend="aot_eager", **kw))
+    # a job's first V is the compiled one: the slot-pair index cache is built there too
+    monkeypatch.setattr(hamiltonian, "_PAIRS", {})
     eager = SeparableHamiltonian(layers=1, width=16, n_rbf=4)
     compiled = SeparableHamiltonian(layers=1, width=16, n_rbf=4, compile=True)
     compiled.load_state_dict(eager.state_dict())
     q, _ = random_slots(batch=4)
     w = torch.randn_like(q)
-    got = _derivatives(compiled, q, w, list(compiled.V.parameters()))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        got = _derivatives(compiled, q, w, list(compiled.V.parameters()))
+    fallbacks = [str(c.message) for c in caught if "running it eager" in str(c.message)]
+    assert not fallbacks, fallbacks               # compiled, not the eager fallback
     want = _derivatives(eager, q, w, list(eager.V.parameters()))
     for a, b in zip(got, want):
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-6), float((a - b).abs().max())
@@ -417,7 +425,7 @@ def test_a_failed_compile_falls_back_to_eager_with_a_warning(monkeypatch):
     monkeypatch.setattr(torch, "compile", broken)
     H = SeparableHamiltonian(layers=1, width=16, n_rbf=4, compile=True)
     q, _ = random_slots(batch=2)
-    with pytest.warns(UserWarning, match="failed .RuntimeError: no C\\+\\+ compiler.; running it eager"):
+    with pytest.warns(UserWarning, match="failed .RuntimeError: no C\\+\\+ compiler / more detail.; running it eager"):
         v, d = H.potential_and_grad(q)
     v2, d2 = SeparableHamiltonian.potential_and_grad(H, q)       # now eager, no new warning
     assert torch.allclose(v, H.potential(q)) and torch.equal(d, d2)

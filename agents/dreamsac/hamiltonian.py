@@ -312,6 +312,10 @@ class SeparableHamiltonian(nn.Module):
         if self._potential_and_grad is None:
             self._potential_and_grad = _compiled(_potential_and_grad, self.compile_potential)
         lead = q.shape[:-2]
+        if self.spatial_dim:
+            # the slot-pair index cache is filled here, outside the traced function: built
+            # inside it (a job's first V), its in-place index writes fail under tracing
+            _unordered_pairs(q.shape[-2], q.device)
         v, d = self._potential_and_grad(self.V, q.reshape(-1, *q.shape[-2:]))
         return v.reshape(lead), d.reshape(q.shape)
 
@@ -342,8 +346,10 @@ def _compiled(fn, compile: bool):
         try:
             return state["fn"](*args)
         except Exception as e:          # noqa: BLE001 - any backend failure; eager re-raises real errors
-            warnings.warn(f"torch.compile of the potential's derivative failed ({type(e).__name__}: "
-                          f"{str(e).splitlines()[0] if str(e) else ''}); running it eager")
+            lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+            why = " / ".join(lines[:2])[:300]
+            warnings.warn(f"torch.compile of the potential's derivative failed "
+                          f"({type(e).__name__}: {why}); running it eager")
             state["fn"] = fn
             return fn(*args)
     return call
