@@ -109,7 +109,8 @@ def evaluate(agent, data: dict, context: int, horizon: int) -> dict:
         row = {"recon": float(loss(dyn.feat(post), image)),
                "mean_image": float(((mean_frame - image) ** 2).sum((-1, -2, -3)).mean())}
         start = {k: v[:, context - 1] for k, v in post.items()}
-        hold_feat = dyn.feat(start)
+        # "nothing moves" from the state imagination starts at (DreamSAC: the mean)
+        hold_feat = dyn.feat(getattr(dyn, "imagine_start", lambda s: s)(start))
         steps = {"open_loop": getattr(dyn, "imagine_step", dyn.img_step)}
         if hasattr(dyn, "train_integrator"):       # DreamSAC: also the integrator it trains
             steps["open_loop_train_integrator"] = (

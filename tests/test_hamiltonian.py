@@ -402,6 +402,7 @@ def test_compiled_potential_matches_eager(monkeypatch):
     monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, backend="aot_eager", **kw))
     # a job's first V is the compiled one: the slot-pair index cache is built there too
     monkeypatch.setattr(hamiltonian, "_PAIRS", {})
+    monkeypatch.setattr(hamiltonian, "_COMPILED", {})
     eager = SeparableHamiltonian(layers=1, width=16, n_rbf=4)
     compiled = SeparableHamiltonian(layers=1, width=16, n_rbf=4, compile=True)
     compiled.load_state_dict(eager.state_dict())
@@ -418,8 +419,13 @@ def test_compiled_potential_matches_eager(monkeypatch):
 
 
 def test_a_failed_compile_falls_back_to_eager_with_a_warning(monkeypatch):
+    from agents.dreamsac import hamiltonian
+    monkeypatch.setattr(hamiltonian, "_COMPILED", {})
+    tried = []
+
     def broken(fn, **kw):
         def call(*args):
+            tried.append(1)
             raise RuntimeError("no C++ compiler\nmore detail")
         return call
     monkeypatch.setattr(torch, "compile", broken)
@@ -427,5 +433,37 @@ def test_a_failed_compile_falls_back_to_eager_with_a_warning(monkeypatch):
     q, _ = random_slots(batch=2)
     with pytest.warns(UserWarning, match="failed .RuntimeError: no C\\+\\+ compiler / more detail.; running it eager"):
         v, d = H.potential_and_grad(q)
-    v2, d2 = SeparableHamiltonian.potential_and_grad(H, q)       # now eager, no new warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                    # eager from now on: no new warning
+        v2, d2 = H.potential_and_grad(q)
+    assert len(tried) == 1                                # the compiled one is not retried
     assert torch.allclose(v, H.potential(q)) and torch.equal(d, d2)
+
+
+def test_an_error_of_the_input_is_raised_not_taken_for_a_failed_compile(monkeypatch):
+    from agents.dreamsac import hamiltonian
+    monkeypatch.setattr(hamiltonian, "_COMPILED", {})
+    calls = []
+
+    def passthrough(fn, **kw):                            # "compiled": the function itself
+        return lambda *args: calls.append(1) or fn(*args)
+    monkeypatch.setattr(torch, "compile", passthrough)
+    H = SeparableHamiltonian(layers=1, width=16, n_rbf=4, compile=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(RuntimeError):
+            H.potential_and_grad(torch.randn(2, 6, 63))   # wrong slot width: eager fails too
+        H.potential_and_grad(random_slots(batch=2)[0])    # still the compiled function
+    assert len(calls) == 2
+
+
+def test_potential_and_grad_keeps_its_graph_under_no_grad_and_fp32_under_autocast():
+    H = SeparableHamiltonian(layers=1, width=16, n_rbf=4)
+    q, _ = random_slots(batch=2)
+    v0, d0 = H.potential_and_grad(q)
+    with torch.no_grad():
+        v, d = H.potential_and_grad(q)
+    assert d.requires_grad and v.requires_grad            # as the create_graph path's
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        v2, d2 = H.potential_and_grad(q)
+    assert d2.dtype == torch.float32 and torch.allclose(d2, d0, rtol=1e-5, atol=1e-7)

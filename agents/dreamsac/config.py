@@ -62,7 +62,8 @@ DEFAULTS.update({
     "train_integrator": "euler", "imag_integrator": "leapfrog",
     # torch.compile of a separable H's V and ∂V/∂q (hamiltonian.py, potential_and_grad):
     # the same values, in fewer, fused kernels (bench/README.md, "Compiling V's
-    # derivative"); its compile cache is on disk (torch's), so a job pays it once
+    # derivative"); each job compiles at its first update (≈ 1 min from torch's on-disk
+    # cache, ≈ 5 min cold)
     "compile_potential": False,
     "imag_noise": False,          # imagination follows the prior mean (the integrator)
     # --- losses (§7.1, Table 7); beta_dyn / beta_rep / free_bits are the backbone's

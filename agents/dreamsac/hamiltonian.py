@@ -41,6 +41,7 @@ equivariant: the actions are exactly what breaks the symmetry (§6.1).
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from typing import Optional
@@ -280,7 +281,6 @@ class SeparableHamiltonian(nn.Module):
         self.c_v = nn.Parameter(torch.tensor(unit))
         # the integrators take ∂V/∂q (with its graph) from potential_and_grad, compiled
         self.compile_potential = compile
-        self._potential_and_grad = None       # built on first use
 
     def inverse_mass(self) -> Tensor:
         L = torch.tril(self.L_off, -1) + torch.diag(nn.functional.softplus(self.c))
@@ -302,21 +302,27 @@ class SeparableHamiltonian(nn.Module):
         return self.V(q)
 
     def potential_and_grad(self, q: Tensor) -> tuple[Tensor, Tensor]:
-        """(V(q), ∂V/∂q) as one first-order graph of plain ops: torch.func's transform of
-        V, so whatever differentiates the result afterwards (the world-model loss through
-        the prior, the actor through imagination) needs no double backward — and
-        torch.compile can take the whole of it (``compile_potential``). The same values
-        as V and its autograd derivative with ``create_graph``, to float rounding. The
-        integrators use it when ``compile_potential`` is set: uncompiled, autograd's
-        double backward is the faster way to the same numbers."""
-        if self._potential_and_grad is None:
-            self._potential_and_grad = _compiled(_potential_and_grad, self.compile_potential)
+        """(V(q), ∂V/∂q) with the graph of both: torch.func's transform of V, which
+        tracing turns into one first-order graph of plain ops, so torch.compile takes all
+        of it, backward included (``compile_potential``); what differentiates the result
+        afterwards (the world-model loss through the prior, the actor through
+        imagination) then runs no double backward. The same values as V and its autograd
+        derivative with ``create_graph``, to float rounding, in fp32 whatever the
+        autocast, and with its graph under ``torch.no_grad()`` too, as the integrators'
+        ``create_graph`` path. The integrators use it when ``compile_potential`` is set:
+        run eager it is the same backward of a backward as autograd's, and no faster.
+
+        Compiled, each new batch size of q is one more (static) compile, and torch runs
+        the function eager past its recompile limit (8): a job uses two sizes (the
+        prior's B × T, imagination's starts)."""
+        fn = _compiled_potential_and_grad() if self.compile_potential else _potential_and_grad
         lead = q.shape[:-2]
-        if self.spatial_dim:
-            # the slot-pair index cache is filled here, outside the traced function: built
-            # inside it (a job's first V), its in-place index writes fail under tracing
-            _unordered_pairs(q.shape[-2], q.device)
-        v, d = self._potential_and_grad(self.V, q.reshape(-1, *q.shape[-2:]))
+        with _no_autocast(q), torch.enable_grad():
+            if self.spatial_dim:
+                # the slot-pair index cache is filled here, outside the traced function:
+                # built inside it (a job's first V), its in-place index writes fail there
+                _unordered_pairs(q.shape[-2], q.device)
+            v, d = fn(self.V, q.reshape(-1, *q.shape[-2:]))
         return v.reshape(lead), d.reshape(q.shape)
 
     def forward(self, q: Tensor, p: Tensor) -> Tensor:
@@ -331,27 +337,46 @@ def _potential_and_grad(V: nn.Module, q: Tensor) -> tuple[Tensor, Tensor]:
     return v, d
 
 
-def _compiled(fn, compile: bool):
-    """``fn`` under torch.compile, or ``fn`` itself. A compile that fails (no C++
-    compiler, an unsupported backend) falls back to eager once, with a warning, instead
-    of stopping a training job: the values are the same either way."""
-    if not compile:
-        return fn
+_COMPILED: dict[str, object] = {}        # one compiled function (and cache) per process
+
+
+def _compiled_potential_and_grad():
+    """``_potential_and_grad`` under torch.compile. A compile that fails (no C++
+    compiler, an unsupported backend) switches to eager for good, with a warning,
+    instead of stopping a training job: the values are the same either way. Errors that
+    eager raises too (bad input) are raised as they are, and out-of-memory passes
+    through untouched."""
+    if "fn" in _COMPILED:
+        return _COMPILED["fn"]
+    fn = _potential_and_grad
     compiled = torch.compile(fn)
-    state = {"fn": compiled}
+    # the backward compiled with the forward, inside the try below (by default it is
+    # compiled lazily at the first backward, where a failure would stop the job)
+    config = torch._functorch.config
+    known = "force_non_lazy_backward_lowering" in getattr(config, "_config", {})
+
+    def eager_backward():
+        return (config.patch(force_non_lazy_backward_lowering=True) if known
+                else contextlib.nullcontext())
+    state = {"eager": False}
 
     def call(*args):
-        if state["fn"] is fn:
+        if state["eager"]:
             return fn(*args)
         try:
-            return state["fn"](*args)
-        except Exception as e:          # noqa: BLE001 - any backend failure; eager re-raises real errors
+            with eager_backward():
+                return compiled(*args)
+        except torch.OutOfMemoryError:
+            raise
+        except Exception as e:          # noqa: BLE001 - decided below: eager raises real errors
+            out = fn(*args)
+            state["eager"] = True
             lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-            why = " / ".join(lines[:2])[:300]
             warnings.warn(f"torch.compile of the potential's derivative failed "
-                          f"({type(e).__name__}: {why}); running it eager")
-            state["fn"] = fn
-            return fn(*args)
+                          f"({type(e).__name__}: {' / '.join(lines[:2])[:300]}); "
+                          f"running it eager")
+            return out
+    _COMPILED["fn"] = call
     return call
 
 
