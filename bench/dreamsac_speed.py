@@ -52,11 +52,10 @@ SAC_OVERRIDES: dict = {}
 
 
 def make(kind: str, preset: str, **over):
-    from agents.dreamer.agent import DreamerV3, DreamerV3RND
-    from agents.dreamsac.agent import DreamSAC
-    cls = {"dreamsac": DreamSAC, "dreamerv3": DreamerV3, "dreamerv3-rnd": DreamerV3RND}[kind]
+    from ood_suite.evaluator import registry
     own = SAC_OVERRIDES if kind == "dreamsac" else {}
-    return cls(OBS, ACT, {"preset": preset, **OVERRIDES, **own, **over}, seed=0)
+    return registry.load(kind)(OBS, ACT, {"preset": preset, **OVERRIDES, **own, **over},
+                               seed=0)
 
 
 def parse_set(items) -> dict:

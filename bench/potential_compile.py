@@ -168,7 +168,6 @@ def updates(args) -> None:
     keys = [k for k in losses["dreamsac eager"][0] if k.endswith("loss")]
     diff = max(abs(a[k] - b[k]) / max(abs(a[k]), 1e-8) for a, b in
                zip(losses["dreamsac eager"], losses["dreamsac compiled"]) for k in keys)
-    imag = {}
     fns = {n: sp.imagine_fn(a, "leapfrog" if n.startswith("dreamsac") else None)
            for n, a in agents.items()}
     for f in fns.values():

@@ -108,15 +108,17 @@ def evaluate(agent, data: dict, context: int, horizon: int) -> dict:
         mean_frame = image.mean((0, 1), keepdim=True)
         row = {"recon": float(loss(dyn.feat(post), image)),
                "mean_image": float(((mean_frame - image) ** 2).sum((-1, -2, -3)).mean())}
-        start = {k: v[:, context - 1] for k, v in post.items()}
-        # "nothing moves" from the state imagination starts at (DreamSAC: the mean)
-        hold_feat = dyn.feat(getattr(dyn, "imagine_start", lambda s: s)(start))
+        # the state imagination starts at (DreamSAC: the posterior's mean); "nothing
+        # moves" holds it
+        begin = getattr(dyn, "imagine_start", lambda s: s)(
+            {k: v[:, context - 1] for k, v in post.items()})
+        hold_feat = dyn.feat(begin)
         steps = {"open_loop": getattr(dyn, "imagine_step", dyn.img_step)}
         if hasattr(dyn, "train_integrator"):       # DreamSAC: also the integrator it trains
             steps["open_loop_train_integrator"] = (
                 lambda s, a: dyn.img_step(s, a, dyn.train_integrator))
         for key, step in steps.items():
-            state = getattr(dyn, "imagine_start", lambda s: s)(start)
+            state = begin
             row[key] = []
             for k in range(1, horizon + 1):
                 # action[t] is taken at frame t: frame context-1+k follows action context-2+k
@@ -128,12 +130,9 @@ def evaluate(agent, data: dict, context: int, horizon: int) -> dict:
 
 
 def build(name: str, space, action_space, preset: str, seed: int):
+    from ood_suite.evaluator import registry
     from ood_suite.evaluator.agent import PRETRAIN
-    if name == "dreamsac":
-        from agents.dreamsac.agent import DreamSAC as cls
-    else:
-        from agents.dreamer.agent import DreamerV3RND as cls
-    agent = cls(space, action_space, {"preset": preset}, seed=seed)
+    agent = registry.load(name)(space, action_space, {"preset": preset}, seed=seed)
     agent.begin_phase(PRETRAIN)
     return agent
 
