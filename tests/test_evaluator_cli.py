@@ -325,6 +325,14 @@ def test_console_script_exit_code_and_agents_listing():
                for line in p.stdout.splitlines())
 
 
+def test_every_installed_agent_loads_and_describes_itself():
+    # `ood-eval agents` prints each one's first docstring line: none may be blank
+    from ood_suite.evaluator import registry
+    infos = registry.describe()
+    assert {"dreamsac", "dreamerv3-rnd", "random"} <= {i.name for i in infos}
+    assert [i.name for i in infos if not (i.ok and i.summary)] == []
+
+
 def test_failing_jobs_are_stored_and_the_grid_goes_on(tmp_path):
     res = tmp_path / "results.sqlite"
     p = ood_eval("--agent", "test_evaluator_helpers:FailingAgent",

@@ -61,6 +61,7 @@ def smoothness_penalty(actions: torch.Tensor, lambda_s: float) -> torch.Tensor:
 
 
 class DreamSAC(DreamerAgent):
+    """DreamSAC: DreamerV3 with a slot-Hamiltonian world model and symmetry exploration."""
     name = "dreamsac"
     # part of every stored result's key: bump when results would change. 2: imagination
     # differentiable through the integrator (the actor's gradient), Opt B freezes h_t's
