@@ -19,7 +19,8 @@ from agents.dreamsac.contrastive import info_nce
 from agents.dreamsac.encoder import ResNetTrunk, SlotAttention, sinusoidal_2d
 from agents.dreamsac.exploration import (AnnealedSymmetry, anneal_weight, scaled_t_anneal,
                                          real_symmetry_reward, symmetry_reward)
-from agents.dreamsac.world_model import SlotDecoder, SlotHamiltonianDynamics, gaussian_kl
+from agents.dreamsac.world_model import (SlotDecoder, SlotHamiltonianDynamics, gaussian_kl,
+                                         scale_gradient)
 from agents.dreamer.world_model import preprocess
 from ood_suite.evaluator.agent import ADAPT_A, ADAPT_B, EVALUATE, PRETRAIN, SCRATCH
 
@@ -107,10 +108,10 @@ def test_a_bad_post_bound_is_a_clear_error(bad):
         resolve_config({"preset": "tiny", "post_bound": bad})
 
 
-@pytest.mark.parametrize("bad", ["false", 0, None])
-def test_dyn_to_encoder_must_be_a_bool(bad):
-    # bool("false") is True: a string would silently turn the gradient path on
-    with pytest.raises(ValueError, match="dyn_to_encoder.? must be true or false"):
+@pytest.mark.parametrize("bad", ["0.5", True, None, -0.1, 1.5])
+def test_dyn_to_encoder_must_be_a_share(bad):
+    # a string or a bool would be read as a number silently; outside [0, 1] it is no share
+    with pytest.raises(ValueError, match="dyn_to_encoder.? must be"):
         resolve_config({"preset": "tiny", "dyn_to_encoder": bad})
 
 
@@ -376,24 +377,44 @@ def _grads(loss, params):
     return sum(0.0 if g is None else float(g.abs().sum()) for g in gs)
 
 
-@pytest.mark.parametrize("dyn_to_encoder", [False, True])
-def test_kl_stop_gradient_directions(dyn_to_encoder):
-    agent = tiny(dyn_to_encoder=dyn_to_encoder)
-    wm = agent.wm
-    data = preprocess(batch(), "cpu")
-    post, prior, _ = wm.observe(data)
+def _kl_grads(share: float) -> dict[str, float]:
+    """Each KL term's gradient (sum of |∂|) on the encoder and on the prior."""
+    wm = tiny(dyn_to_encoder=share).wm
+    post, prior, _ = wm.observe(preprocess(batch(), "cpu"))
     dyn, rep, _ = wm.kl_losses(post, prior)
     dyn, rep = dyn.mean(), rep.mean()
-    groups = wm.param_groups()
     ham = list(wm.dynamics.ham.parameters()) + list(wm.dynamics.prior_std.parameters())
-    enc = groups["encoder"]
-    assert _grads(dyn, ham) > 0
-    if dyn_to_encoder:     # DreamerV3's path (issue 15): through Z_{t-1}, the encoder too
-        assert _grads(dyn, enc) > 0
-    else:                  # the default since version 7: L_dyn trains the prior only
-        assert _grads(dyn, enc) == 0.0
-    assert _grads(rep, enc) > 0 and _grads(rep, ham) == 0.0      # L_rep trains the encoder
-    assert _grads(dyn, list(wm.dynamics.ham.H.parameters())) > 0  # through ∂H (create_graph)
+    enc = wm.param_groups()["encoder"]
+    return {"dyn_enc": _grads(dyn, enc), "dyn_prior": _grads(dyn, ham),
+            "dyn_H": _grads(dyn, list(wm.dynamics.ham.H.parameters())),
+            "rep_enc": _grads(rep, enc), "rep_prior": _grads(rep, ham)}
+
+
+@pytest.mark.parametrize("share", [0.0, 0.3, 1.0])
+def test_scale_gradient_keeps_the_value_and_scales_the_gradient(share):
+    x = torch.randn(4, 3, generator=torch.Generator().manual_seed(0), requires_grad=True)
+    y = scale_gradient(x * 2.0, share)
+    assert torch.equal(y, x * 2.0)
+    if share == 0:
+        assert not y.requires_grad
+    else:
+        (g,) = torch.autograd.grad((y * y).sum(), x)
+        assert torch.allclose(g, share * 8.0 * x.detach())
+
+
+def test_kl_stop_gradient_directions():
+    """L_rep trains the encoder only; L_dyn the prior (through ∂H: create_graph), and the
+    encoder through Z_{t−1} with the share ``dyn_to_encoder`` of its gradient: none at 0,
+    DreamerV3's whole path at 1, proportionally between."""
+    off, part, full = (_kl_grads(s) for s in (0.0, 0.25, 1.0))
+    for g in (off, part, full):
+        assert g["dyn_prior"] > 0 and g["dyn_H"] > 0
+        assert g["rep_enc"] > 0 and g["rep_prior"] == 0.0
+    assert off["dyn_enc"] == 0.0 and full["dyn_enc"] > 0
+    assert part["dyn_enc"] == pytest.approx(0.25 * full["dyn_enc"], rel=1e-4)
+    # the share scales the encoder's path only: the prior's gradient is the same
+    assert part["dyn_prior"] == pytest.approx(full["dyn_prior"], rel=1e-5)
+    assert off["dyn_prior"] == pytest.approx(full["dyn_prior"], rel=1e-5)
 
 
 def test_integrator_is_a_switch():
@@ -935,7 +956,7 @@ _RECORDED_UPDATES = {
 
 # recorded before version 6 bounded the posterior mean, version 7 detached Z_{t−1} in
 # L_dyn, version 8 bounded the stds and version 9 flowed the posterior mean: these cases keep the settings they were recorded with
-_UNBOUNDED = {"post_bound": None, "dyn_to_encoder": True, "max_std": None,
+_UNBOUNDED = {"post_bound": None, "dyn_to_encoder": 1.0, "max_std": None,
               "prior_from_mean": False}
 _UPDATE_CASES = {
     "pretrain": (_UNBOUNDED, PRETRAIN),

@@ -47,9 +47,11 @@ DEFAULTS.update({
     # pretraining until the Hamiltonian prior cannot follow and the KL diverges
     # (BENCHMARK.md, "Budgets"); 5 is 50 posterior stds (min_std) per coordinate
     "post_bound": 5.0,
-    # L_dyn's gradient reaches the encoder through Z_{t−1} (DreamerV3's path) — off since
-    # version 7: it dominated the encoder's gradient and collapsed the posterior
-    "dyn_to_encoder": False,
+    # the share of L_dyn's gradient that reaches the encoder through Z_{t−1}, in [0, 1]
+    # (1: DreamerV3's path and the seed's Eq. 19, no stop-gradient on Z_{t−1}; 0: L_dyn
+    # trains the prior only, versions 7–10: at 1 it dominated the encoder's gradient and
+    # collapsed the posterior)
+    "dyn_to_encoder": 0.0,
     # the prior flows the posterior's mean of Z_{t−1}, imagination starts from it and
     # the real |ΔH| is taken between means (False: the sample, versions ≤ 8). A
     # Hamiltonian flow keeps phase-space volume, so it cannot shrink a sample's noise:
@@ -124,9 +126,11 @@ def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None =
     if top is not None and not top > out["min_std"]:
         raise ValueError(f"max_std must be a number above min_std ({out['min_std']}) or "
                          f"None (null), got {top!r}")
-    for key in ("dyn_to_encoder", "prior_from_mean"):
-        if out[key] is None:
-            raise ValueError(f"{key} must be true or false, got None")
+    share = out["dyn_to_encoder"]
+    if share is None or not 0.0 <= share <= 1.0:
+        raise ValueError(f"dyn_to_encoder must be a number in [0, 1], got {share!r}")
+    if out["prior_from_mean"] is None:
+        raise ValueError("prior_from_mean must be true or false, got None")
     if out["slot_dim"] % 2:
         raise ValueError("slot_dim must be even (q and p halves)")
     return out

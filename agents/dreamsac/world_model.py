@@ -30,11 +30,13 @@ noise, and a prior fed samples carries that noise into every prediction. Imagina
 starts from the posterior mean for the same reason; the decoder and the heads still see
 samples (the reparameterised path that trains the std). Gradient paths (Eq. 19):
 L_dyn = KL[sg(q_t) || p(· | sg(Z_{t−1}), a_{t−1})] trains H_phi, g_phi and σ only, and
-L_rep = KL[q || sg(p)] the encoder only. ``dyn_to_encoder=True`` lets L_dyn reach the
-encoder through Z_{t−1} too (DreamerV3's path, versions 4–6): over DreamSAC's 768
-continuous coordinates that gradient is ~30× the reconstruction's on the encoder at
-initialisation, and the posterior collapsed to one frame-independent point
-(bench/dreamsac_loss_share.py; BENCHMARK.md, "Budgets").
+L_rep = KL[q || sg(p)] the encoder only. ``dyn_to_encoder`` > 0 lets that share of
+L_dyn's gradient reach the encoder through Z_{t−1} too (1: DreamerV3's path, versions
+4–6): over DreamSAC's 768 continuous coordinates that gradient is ~30× the
+reconstruction's on the encoder at initialisation, and the posterior collapsed to one
+frame-independent point (bench/dreamsac_loss_share.py; BENCHMARK.md, "Budgets"); at a
+share of 0.2 it still stills the posterior's motion (bench/README.md, "Why DreamSAC's
+prior does not predict").
 """
 from __future__ import annotations
 
@@ -52,7 +54,7 @@ from . import integrators as _int
 from agents.dreamer import runtime
 from .hamiltonian import HamiltonianDynamics
 
-__all__ = ["gaussian_kl", "SlotHamiltonianDynamics", "SlotDecoder", "ViewpointLoss",
+__all__ = ["gaussian_kl", "scale_gradient", "SlotHamiltonianDynamics", "SlotDecoder", "ViewpointLoss",
            "make_trunk"]
 
 State = dict[str, torch.Tensor]
@@ -84,6 +86,15 @@ def gaussian_kl(m1, s1, m2, s2) -> torch.Tensor:
     var1, var2 = s1 * s1, s2 * s2
     kl = torch.log(s2 / s1) + (var1 + (m1 - m2) ** 2) / (2.0 * var2) - 0.5
     return kl.sum((-1, -2))
+
+
+def scale_gradient(x: torch.Tensor, share: float) -> torch.Tensor:
+    """``x``, with the gradient that passes through it scaled by ``share`` (0: detached,
+    1: unchanged); the value is ``x`` exactly."""
+    if share == 1:
+        return x
+    x0 = x.detach()
+    return x0 if share == 0 else x0 + share * (x - x0)
 
 
 def make_trunk(cfg: Mapping[str, Any], image_size: int, channels: int) -> ResNetTrunk:
@@ -260,11 +271,10 @@ class SlotHamiltonianDynamics(nn.Module):
             posts.append(state)
         post = {k: torch.stack([s[k] for s in posts], 1) for k in posts[0]}
         # prior of every step from the previous posterior (its mean, or with
-        # prior_from_mean=False its sample), batched over B×T; detached unless
-        # dyn_to_encoder: then L_dyn trains the prior only (module doc)
+        # prior_from_mean=False its sample), batched over B×T; the share dyn_to_encoder
+        # of L_dyn's gradient reaches the encoder through it (module doc)
         prev_z = torch.cat([z0.unsqueeze(1), self.flow_state(post)["z"][:, :-1]], 1)
-        if not self.dyn_to_encoder:
-            prev_z = prev_z.detach()
+        prev_z = scale_gradient(prev_z, self.dyn_to_encoder)
         mean, std = self.prior_from(prev_z, prev_action)
         first = is_first.to(torch.bool).view(b, t, 1, 1)
         mean = torch.where(first, torch.zeros_like(mean), mean)
