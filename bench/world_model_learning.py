@@ -16,9 +16,13 @@ updates on held-out episodes:
   actor learns in; DreamSAC's leapfrog), beside ``hold``: the start state's own
   reconstruction used for every later frame ("nothing moves"). A prior that predicts is
   below ``hold``. For DreamSAC also ``open_loop_train_integrator``: the same with the
-  integrator its prior is trained with (Euler).
+  integrator its prior is trained with (Euler);
+- DreamSAC's prior one step ahead in latent space (:func:`latent_prediction`): how much
+  of the posterior mean's change per frame its prior predicts.
 
-``--load AGENT=PATH`` starts an agent from a saved one; ``--updates 0`` then only
+An agent may be a variant, ``NAME:KEY=VALUE,...`` (its config overrides, ``--set``'s
+values), e.g. ``--agents dreamsac dreamsac:max_std=0.3``: variants of one agent are
+trained on the same batches side by side. ``--load AGENT=PATH`` starts an agent from a saved one; ``--updates 0`` then only
 measures it (a job's pretrained world model, e.g. from its stage cache).
 
     MUJOCO_GL=egl OMP_NUM_THREADS=1 python bench/world_model_learning.py --updates 300 \\
@@ -126,13 +130,44 @@ def evaluate(agent, data: dict, context: int, horizon: int) -> dict:
                 row[key].append(float(loss(dyn.feat(state), image[:, context - 1 + k])))
         row["hold"] = [float(loss(hold_feat, image[:, context - 1 + k]))
                        for k in range(1, horizon + 1)]
+        if hasattr(dyn, "prior_from"):
+            row.update(latent_prediction(dyn, post, data["prev_action"]))
     return row
 
 
-def build(name: str, space, action_space, preset: str, seed: int):
+def latent_prediction(dyn, post: dict, prev_action) -> dict:
+    """DreamSAC's prior one step ahead in latent space, from the previous posterior mean
+    (what L_dyn trains): ``move``, the posterior mean's change per frame (RMS per
+    coordinate); ``explained``, the share of that change the prior's mean predicts
+    (1 − ‖m_t − Φ(m_{t−1})‖² / ‖m_t − m_{t−1}‖²; 0: no better than "nothing moves");
+    ``kl_prior`` and ``kl_hold``, the KL of the posterior from the prior and from the
+    prior's std around the previous mean."""
+    from agents.dreamsac.world_model import gaussian_kl
+    m, s = post["mean"], post["std"]
+    pm, ps = dyn.prior_from(m[:, :-1], prev_action[:, 1:])
+    now, before = m[:, 1:], m[:, :-1]
+    held = ((now - before) ** 2).sum()
+    return {"move": float(((now - before) ** 2).mean().sqrt()),
+            "explained": float(1 - ((now - pm) ** 2).sum() / held),
+            "kl_prior": float(gaussian_kl(now, s[:, 1:], pm, ps).mean()),
+            "kl_hold": float(gaussian_kl(now, s[:, 1:], before, ps).mean())}
+
+
+def parse_agent(label: str) -> tuple[str, dict]:
+    """``NAME`` or ``NAME:KEY=VALUE,KEY=VALUE`` (a variant: ``--set``'s JSON values)."""
+    from ood_suite.evaluator.protocols import parse_overrides
+    name, _, sets = label.partition(":")
+    if name not in AGENTS:
+        raise ValueError(f"unknown agent {name!r} in {label!r}; expected one of {AGENTS}")
+    return name, dict(parse_overrides(sets.split(",") if sets else []))
+
+
+def build(label: str, space, action_space, preset: str, seed: int):
     from ood_suite.evaluator import registry
     from ood_suite.evaluator.agent import PRETRAIN
-    agent = registry.load(name)(space, action_space, {"preset": preset}, seed=seed)
+    name, overrides = parse_agent(label)
+    agent = registry.load(name)(space, action_space, {"preset": preset, **overrides},
+                                seed=seed)
     agent.begin_phase(PRETRAIN)
     return agent
 
@@ -163,7 +198,9 @@ def plot(rows: dict, path: str) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", default="OOD/WalkerWalk-Train-v0")
-    ap.add_argument("--agents", nargs="+", default=list(AGENTS), choices=AGENTS)
+    ap.add_argument("--agents", nargs="+", default=list(AGENTS), metavar="NAME[:KEY=VALUE,...]",
+                    help=f"{' or '.join(AGENTS)}, each optionally with config overrides "
+                         "(a variant, e.g. dreamsac:dyn_to_encoder=0.2)")
     ap.add_argument("--preset", default="small")
     ap.add_argument("--updates", type=int, default=300)
     ap.add_argument("--eval-every", type=int, default=50)
@@ -183,8 +220,16 @@ def main() -> None:
     loads = dict(item.split("=", 1) for item in args.load)
     if set(loads) - set(args.agents):
         ap.error(f"--load names an agent not in --agents: {sorted(set(loads) - set(args.agents))}")
-    if args.context < 2 or args.context + args.horizon > args.episode_length:
-        ap.error("need 2 <= --context and --context + --horizon <= --episode-length")
+    try:                             # before the rollouts: a bad variant fails fast
+        from ood_suite.evaluator import registry
+        for label in args.agents:
+            name, overrides = parse_agent(label)
+            registry.load(name).resolve_config({"preset": args.preset, **overrides})
+    except ValueError as e:          # ConfigError is one: a one-line error
+        ap.error(str(e))
+    # the held-out chunks start at the episode's start and at its middle
+    if args.context < 2 or args.context + args.horizon > args.episode_length - args.episode_length // 2:
+        ap.error("need 2 <= --context and --context + --horizon <= half the --episode-length")
 
     import gymnasium as gym
     import numpy as np
@@ -226,6 +271,9 @@ def main() -> None:
                   f"{row['mean_image']:6.1f}), open loop {np.mean(row['open_loop']):7.1f} "
                   f"vs hold {np.mean(row['hold']):7.1f} (gain {gain:+.1f}); "
                   f"{row['seconds_per_update']:.2f} s/update"
+                  + (f"; latent move {row['move']:.3f}, explained by the prior "
+                     f"{row['explained']:+.3f}, KL {row['kl_prior']:.1f} (hold "
+                     f"{row['kl_hold']:.1f})" if "move" in row else "")
                   + (f"; open loop with the training integrator "
                      f"{np.mean(row['open_loop_train_integrator']):7.1f}"
                      if "open_loop_train_integrator" in row else ""), flush=True)
@@ -242,6 +290,7 @@ def main() -> None:
             measure(u)
     shown = dict(vars(args))        # no paths of this machine in the record: the last two parts
     shown["load"] = [f"{n}={os.path.join(*Path(p).parts[-2:])}" for n, p in loads.items()]
+    shown["out"] = os.path.basename(args.out)
     out = {"args": shown, "torch": torch.__version__, "agents": rows}
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
