@@ -153,6 +153,12 @@ def latent_prediction(dyn, post: dict, prev_action) -> dict:
             "kl_hold": float(gaussian_kl(now, s[:, 1:], before, ps).mean())}
 
 
+def generators(agent) -> list:
+    """The agent's random generators (its device one, DreamSAC's host one)."""
+    return [g for g in (getattr(agent, "generator", None), getattr(agent, "host_generator", None))
+            if g is not None]
+
+
 def parse_agent(label: str) -> tuple[str, dict]:
     """``NAME`` or ``NAME:KEY=VALUE,KEY=VALUE`` (a variant: ``--set``'s JSON values)."""
     from ood_suite.evaluator.protocols import parse_overrides
@@ -260,8 +266,13 @@ def main() -> None:
 
     def measure(updates: int) -> None:
         for n, agent in agents.items():
+            # the posterior's samples draw from the agent's generator: restored after, so
+            # how often a run evaluates does not change what it trains on
+            before = [g.get_state() for g in generators(agent)]
             evals = [evaluate(agent, preprocess(b, agent.device), args.context, args.horizon)
                      for b in checks]
+            for g, state in zip(generators(agent), before):
+                g.set_state(state)
             row = {k: (float(np.mean([e[k] for e in evals])) if k in ("recon", "mean_image")
                        else np.mean([e[k] for e in evals], 0).tolist()) for k in evals[0]}
             row.update(updates=updates, seconds_per_update=seconds[n] / max(updates, 1))
