@@ -160,7 +160,8 @@ def generators(agent) -> list:
 
 
 def parse_agent(label: str) -> tuple[str, dict]:
-    """``NAME`` or ``NAME:KEY=VALUE,KEY=VALUE`` (a variant: ``--set``'s JSON values)."""
+    """``NAME`` or ``NAME:KEY=VALUE,KEY=VALUE`` (a variant: ``--set``'s JSON values,
+    without commas of their own)."""
     from ood_suite.evaluator.protocols import parse_overrides
     name, _, sets = label.partition(":")
     if name not in AGENTS:
@@ -223,9 +224,14 @@ def main() -> None:
                          "'agent' file); with --updates 0, only measure it")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "world_model_learning.json"))
     args = ap.parse_args()
-    loads = dict(item.split("=", 1) for item in args.load)
-    if set(loads) - set(args.agents):
-        ap.error(f"--load names an agent not in --agents: {sorted(set(loads) - set(args.agents))}")
+    if len(set(args.agents)) < len(args.agents):
+        ap.error("--agents lists an agent twice")
+    loads = {}
+    for item in args.load:          # AGENT=PATH, AGENT a label of --agents (it may hold '=')
+        label = max((a for a in args.agents if item.startswith(a + "=")), key=len, default=None)
+        if label is None:
+            ap.error(f"--load {item!r} names no agent of --agents")
+        loads[label] = item[len(label) + 1:]
     try:                             # before the rollouts: a bad variant fails fast
         from ood_suite.evaluator import registry
         for label in args.agents:

@@ -392,9 +392,13 @@ def _kl_grads(share: float) -> dict[str, float]:
 
 @pytest.mark.parametrize("share", [0.0, 0.3, 1.0])
 def test_scale_gradient_keeps_the_value_and_scales_the_gradient(share):
-    x = torch.randn(4, 3, generator=torch.Generator().manual_seed(0), requires_grad=True)
+    x = torch.randn(4, 3, generator=torch.Generator().manual_seed(0))
+    x[0, 0] = float("inf")          # an unbounded posterior's value passes as it is
+    x.requires_grad_(True)
     y = scale_gradient(x * 2.0, share)
     assert torch.equal(y, x * 2.0)
+    x = x.detach()[1:].requires_grad_(True)
+    y = scale_gradient(x * 2.0, share)
     if share == 0:
         assert not y.requires_grad
     else:

@@ -93,8 +93,11 @@ def scale_gradient(x: torch.Tensor, share: float) -> torch.Tensor:
     1: unchanged); the value is ``x`` exactly."""
     if share == 1:
         return x
-    x0 = x.detach()
-    return x0 if share == 0 else x0 + share * (x - x0)
+    if share == 0 or not x.requires_grad:
+        return x.detach()
+    y = x.clone()                   # the hook scales this path's gradient only
+    y.register_hook(lambda grad: grad * share)
+    return y
 
 
 def make_trunk(cfg: Mapping[str, Any], image_size: int, channels: int) -> ResNetTrunk:
