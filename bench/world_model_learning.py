@@ -22,8 +22,9 @@ updates on held-out episodes:
 
 An agent may be a variant, ``NAME:KEY=VALUE,...`` (its config overrides, ``--set``'s
 values), e.g. ``--agents dreamsac dreamsac:max_std=0.3``: variants of one agent are
-trained on the same batches side by side. ``--load AGENT=PATH`` starts an agent from a saved one; ``--updates 0`` then only
-measures it (a job's pretrained world model, e.g. from its stage cache).
+trained on the same batches side by side. ``--load AGENT=PATH`` starts an agent from a
+saved one; ``--updates 0`` then only measures it (a job's pretrained world model, e.g.
+from its stage cache).
 
     MUJOCO_GL=egl OMP_NUM_THREADS=1 python bench/world_model_learning.py --updates 300 \\
         --eval-every 50 --episodes 6 --episode-length 400 --held-out 2 \\
@@ -146,9 +147,9 @@ def latent_prediction(dyn, post: dict, prev_action) -> dict:
     m, s = post["mean"], post["std"]
     pm, ps = dyn.prior_from(m[:, :-1], prev_action[:, 1:])
     now, before = m[:, 1:], m[:, :-1]
-    held = ((now - before) ** 2).sum()
-    return {"move": float(((now - before) ** 2).mean().sqrt()),
-            "explained": float(1 - ((now - pm) ** 2).sum() / held),
+    moved = (now - before) ** 2
+    return {"move": float(moved.mean().sqrt()),
+            "explained": float(1 - ((now - pm) ** 2).sum() / moved.sum()),
             "kl_prior": float(gaussian_kl(now, s[:, 1:], pm, ps).mean()),
             "kl_hold": float(gaussian_kl(now, s[:, 1:], before, ps).mean())}
 
@@ -169,12 +170,9 @@ def parse_agent(label: str) -> tuple[str, dict]:
     return name, dict(parse_overrides(sets.split(",") if sets else []))
 
 
-def build(label: str, space, action_space, preset: str, seed: int):
-    from ood_suite.evaluator import registry
+def build(cls, config: dict, space, action_space, seed: int):
     from ood_suite.evaluator.agent import PRETRAIN
-    name, overrides = parse_agent(label)
-    agent = registry.load(name)(space, action_space, {"preset": preset, **overrides},
-                                seed=seed)
+    agent = cls(space, action_space, config, seed=seed)
     agent.begin_phase(PRETRAIN)
     return agent
 
@@ -232,11 +230,14 @@ def main() -> None:
         if label is None:
             ap.error(f"--load {item!r} names no agent of --agents")
         loads[label] = item[len(label) + 1:]
+    variants = {}                    # label -> (agent class, config)
     try:                             # before the rollouts: a bad variant fails fast
         from ood_suite.evaluator import registry
         for label in args.agents:
             name, overrides = parse_agent(label)
-            registry.load(name).resolve_config({"preset": args.preset, **overrides})
+            cls, config = registry.load(name), {"preset": args.preset, **overrides}
+            cls.resolve_config(config)
+            variants[label] = cls, config
     except ValueError as e:          # ConfigError is one: a one-line error
         ap.error(str(e))
     # the held-out chunks start at the episode's start and at its middle
@@ -258,8 +259,8 @@ def main() -> None:
     held = random_episodes(args.env, args.held_out, args.episode_length, args.seed + 10_000)
     print(f"{len(train)} + {len(held)} random episodes in {time.time() - t0:.0f} s", flush=True)
     env = gym.make(args.env)
-    agents = {n: build(n, env.observation_space, env.action_space, args.preset, args.seed)
-              for n in args.agents}
+    agents = {n: build(cls, config, env.observation_space, env.action_space, args.seed)
+              for n, (cls, config) in variants.items()}
     for n, path in loads.items():
         agents[n].load(path)
         agents[n].begin_phase(PRETRAIN)

@@ -54,8 +54,8 @@ from . import integrators as _int
 from agents.dreamer import runtime
 from .hamiltonian import HamiltonianDynamics
 
-__all__ = ["gaussian_kl", "scale_gradient", "SlotHamiltonianDynamics", "SlotDecoder", "ViewpointLoss",
-           "make_trunk"]
+__all__ = ["gaussian_kl", "scale_gradient", "SlotHamiltonianDynamics", "SlotDecoder",
+           "ViewpointLoss", "make_trunk"]
 
 State = dict[str, torch.Tensor]
 
