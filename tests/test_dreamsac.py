@@ -5,6 +5,7 @@ Fast (tiny preset, batches of 2 × 8), seeded, one torch thread.
 from __future__ import annotations
 
 import math
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -493,6 +494,29 @@ def test_exploration_ablations_train(exploration):
     if exploration != "none":
         assert "actor_loss" in m
     assert ("anneal_w" in m) == (exploration == "symmetry_only")
+
+
+def test_an_update_with_the_compiled_potential_trains(monkeypatch):
+    """The `small` preset's compiled V derivative (compile_potential) through a whole
+    pretraining update — the world model's prior and the actor's backward, which keeps
+    its graph for the critic's — with the same losses as the eager derivative (the
+    ``aot_eager`` backend: dynamo and AOTAutograd, no C++ kernels to wait for)."""
+    from agents.dreamsac import hamiltonian
+    real = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, backend="aot_eager", **kw))
+    monkeypatch.setattr(hamiltonian, "_COMPILED", {})
+    losses = {}
+    for compiled in (False, True):
+        agent = tiny(ham_separable=True, compile_potential=compiled)
+        agent.begin_phase(PRETRAIN)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            m = agent.train(batch(reward=False))
+        assert not [c for c in caught if "running it eager" in str(c.message)]
+        losses[compiled] = {k: float(v) for k, v in m.items() if k.endswith("loss")}
+    assert "actor_loss" in losses[True] and "dyn_loss" in losses[True]
+    for k, v in losses[False].items():
+        assert losses[True][k] == pytest.approx(v, rel=1e-4, abs=1e-6), k
 
 
 def test_symmetry_stream_switches_from_rnd_to_dH():

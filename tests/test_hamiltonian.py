@@ -418,6 +418,30 @@ def test_compiled_potential_matches_eager(monkeypatch):
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-6), float((a - b).abs().max())
 
 
+def test_the_compiled_potential_backpropagates_with_retain_graph(monkeypatch):
+    """The actor's loss is backpropagated with retain_graph (it shares the critic's forward
+    with the critic's loss): the compiled derivative's backward must allow it — with
+    torch's donated buffers on, a backward compiled with its forward runs only once, and
+    version 10's `cpu` job failed at its first update."""
+    import torch._functorch.config as functorch_config
+    from agents.dreamsac import hamiltonian
+    real = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, backend="aot_eager", **kw))
+    monkeypatch.setattr(hamiltonian, "_COMPILED", {})
+    monkeypatch.setattr(functorch_config, "donated_buffer", True)      # torch's default
+    H = SeparableHamiltonian(layers=1, width=16, n_rbf=4, compile=True)
+    q = random_slots(batch=4)[0].requires_grad_(True)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        v, d = H.potential_and_grad(q)
+    assert not [c for c in caught if "running it eager" in str(c.message)]   # compiled
+    loss = v.sum() + d.square().sum()
+    loss.backward(retain_graph=True)
+    first = q.grad.clone()
+    loss.backward()
+    assert torch.allclose(q.grad, 2 * first) and float(first.abs().sum()) > 0
+
+
 def test_a_failed_compile_falls_back_to_eager_with_a_warning(monkeypatch):
     from agents.dreamsac import hamiltonian
     monkeypatch.setattr(hamiltonian, "_COMPILED", {})
