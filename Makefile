@@ -6,12 +6,15 @@ VENV := .venv
 BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
 export OMP_WAIT_POLICY ?= PASSIVE
+# where torch comes from (README, "Set-up"): empty, pip's configured indexes (PyPI's Linux
+# wheel is the CUDA build); e.g. https://download.pytorch.org/whl/cpu for CPU only
+TORCH_INDEX ?=
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	# torch first, pinned: the CPU wheel; the package's own torch range then installs nothing more.
-	$(BIN)/pip install -q torch==2.13.0
+	# torch first, pinned; the package's own torch range then installs nothing more.
+	$(BIN)/pip install -q torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/pip install -q -e '.[agents,test,ray,stats]'
 	touch $@
 

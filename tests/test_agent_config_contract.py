@@ -48,3 +48,11 @@ def test_the_budgets_learning_rates_and_clip_reach_every_reference_agent(agent, 
     assert want["lr_world_model"] != 1e-4           # the case that shows it
     agent_ = registry.load(agent)(*spaces, dict(job.config, preset="tiny"), 0)
     assert agent_.cfg["lr_world_model"] == want["lr_world_model"]
+
+
+@pytest.mark.parametrize("agent", REFERENCE[1:] + ("pretrained",))
+def test_every_torch_agent_takes_the_gpu_when_there_is_one(agent):
+    # README, "GPUs": the torch agents default to device=auto (CUDA when torch sees a GPU);
+    # `pretrained` used to default to the CPU
+    from ood_suite.evaluator import registry
+    assert registry.load(agent).default_config("cpu")["device"] == "auto"

@@ -24,6 +24,7 @@ import torch
 from ood_suite.evaluator.agent import Agent
 from ood_suite.evaluator.replay import sha256_file
 
+from .runtime import resolve_device
 from .weights import WeightsError, load_policy
 
 __all__ = ["Pretrained", "resolve_weights", "packaged_weights_dir"]
@@ -59,7 +60,7 @@ class Pretrained(Agent):
 
     @classmethod
     def default_config(cls, budget: str) -> dict[str, Any]:
-        return {"weights": None, "device": "cpu"}
+        return {"weights": None, "device": "auto"}
 
     @classmethod
     def prepare_config(cls, config: Mapping[str, Any]) -> dict[str, Any]:
@@ -72,10 +73,7 @@ class Pretrained(Agent):
     def __init__(self, observation_space: gym.Space, action_space: gym.spaces.Box,
                  config: Mapping[str, Any] | None = None, seed: int = 0):
         super().__init__(observation_space, action_space, config, seed)
-        dev = self.config.get("device", "cpu")
-        if dev == "auto":
-            dev = "cuda" if torch.cuda.is_available() else "cpu"
-        self.device = torch.device(dev)
+        self.device = resolve_device(self.config.get("device"))
         path = resolve_weights(self.config.get("weights"))
         sha = self.config.get("weights_sha256")
         if sha is not None and sha256_file(path) != sha:
