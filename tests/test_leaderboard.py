@@ -509,22 +509,41 @@ def test_intervals_are_reproducible_whatever_the_global_rng():
 
 
 def test_integrator_report_on_a_separable_model():
-    """The cpu preset's separable H_phi: leapfrog steps carry a cache in the state."""
+    """Table 10's numbers on the cpu preset's separable H_phi (whose leapfrog steps return
+    a cache beside the tensors): σ_H is the std over time of H_phi along a rollout, the
+    MSE the decoded open-loop prediction's error, and the two integrators start from the
+    same state and then part."""
     import gymnasium as gym
+    import torch
+    from agents.dreamer.world_model import model_image
     from agents.dreamsac.agent import DreamSAC
     from leaderboard.table10 import integrator_report
     obs = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
     act = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
     agent = DreamSAC(obs, act, {"preset": "tiny", "ham_separable": True}, seed=0)
     rng = np.random.default_rng(0)
-    frames = rng.integers(0, 256, (2, 6, 64, 64, 3), dtype=np.uint8)
-    actions = np.zeros((2, 5, 1), np.float32)
+    frames = rng.integers(0, 256, (1, 6, 64, 64, 3), dtype=np.uint8)
+    actions = rng.uniform(-1, 1, (1, 5, 1)).astype(np.float32)
     reps = {i: integrator_report(agent, frames, actions, integrator=i, horizon=5)
             for i in ("euler", "leapfrog")}
     for r in reps.values():
-        assert np.isfinite(r["mse"]) and r["sigma_h"] >= 0 and len(r["energy"]) == 6
-    # the same start state (the posterior mean) for both integrators
+        assert len(r["energy"]) == 6
+        # one rollout: σ_H is the std of its energy over time (torch's, Bessel-corrected)
+        assert r["sigma_h"] == pytest.approx(np.std(r["energy"], ddof=1), rel=1e-5)
+    # the same start state (the posterior mean) for both integrators, then different flows
     assert reps["euler"]["energy"][0] == reps["leapfrog"]["energy"][0]
+    assert reps["euler"]["energy"][1] != reps["leapfrog"]["energy"][1]
+    # one step: the MSE of the decoded prediction of frame 1 from frame 0's posterior mean
+    wm = agent.wm
+    with torch.no_grad():
+        img = model_image(torch.as_tensor(frames))
+        state = wm.dynamics.obs_step(wm.dynamics.initial(1), torch.zeros(1, 1),
+                                     wm.embed(img[:, 0]), torch.ones(1, dtype=torch.bool),
+                                     sample=False)
+        state = wm.dynamics.img_step(state, torch.as_tensor(actions[:, 0]), "leapfrog")
+        want = ((wm.decoder(wm.dynamics.feat(state)) - img[:, 1]) ** 2).mean().item()
+    one = integrator_report(agent, frames, actions, integrator="leapfrog", horizon=1)
+    assert one["mse"] == pytest.approx(want, rel=1e-5)
 
 
 # -- review fixes: unlike measurements, a dead child, bad seeds and tasks ----------------
