@@ -3,6 +3,13 @@ import os
 import tempfile
 
 import pytest
+from hypothesis import settings
+
+# Property tests are reproducible: the same examples every run (derandomize), no example
+# database left behind or replayed (database=None), and no per-example deadline, which a
+# loaded machine would trip. Each test's own max_examples still applies.
+settings.register_profile("ood-suite", derandomize=True, database=None, deadline=None)
+settings.load_profile("ood-suite")
 
 # The repository's committed results/ must not leak into the tests' stores (ood-eval and
 # the leaderboard import it by default): every test, and every process it starts, sees

@@ -172,10 +172,15 @@ def _kl_setup():
 
 def test_imagined_continue_is_the_heads_mode_without_gradient():
     wm = tiny().wm
-    feat = torch.randn(64, wm.dynamics.feat_dim, requires_grad=True)
+    g = torch.Generator().manual_seed(0)
+    feat = torch.randn(64, wm.dynamics.feat_dim, generator=g, requires_grad=True)
+    # logits of both signs: random output weights, zero bias (the head has one output, so
+    # a random bias alone would shift every logit the same way)
     with torch.no_grad():
-        wm.cont_head.head.bias.normal_(0.0, 3.0)         # logits of both signs
+        wm.cont_head.head.weight.normal_(0.0, 1.0, generator=g)
+        wm.cont_head.head.bias.zero_()
     logits = wm.cont_head(feat).squeeze(-1)
+    assert (logits > 0).any() and (logits < 0).any()    # so the mode takes both values
     c = wm.cont(feat)
     assert torch.equal(c, (logits > 0).float())
     assert not c.requires_grad

@@ -56,7 +56,7 @@ def tiny(seed: int = 0, **kw) -> DreamSAC:
 def test_module_shapes_at_paper_slot_layout():
     cfg = resolve_config({"preset": "tiny", "num_slots": 6, "slot_dim": 128, "slot_in": 32})
     trunk = ResNetTrunk(width=16, stages=2, image_size=64, out=32)
-    x = torch.rand(3, 64, 64, 3) - 0.5
+    x = torch.rand(3, 64, 64, 3, generator=torch.Generator().manual_seed(0)) - 0.5
     assert trunk.feature_map(x).shape == (3, 32, 8, 8)
     emb = trunk(x)
     assert emb.shape == (3, 64 * 32) and trunk.locations == 64
@@ -259,7 +259,8 @@ def test_info_nce_lower_for_matched_than_shuffled_pairs():
 def test_augmentations_keep_shape_dtype_and_are_seeded():
     assert blur_kernel(64) == 7 and blur_kernel(224) == 23
     aug = ViewAugment(64)
-    x = torch.rand(4, 64, 64, 3) - 0.5
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(4, 64, 64, 3, generator=g) - 0.5
     before = torch.random.get_rng_state()
     a = aug(x, torch.Generator().manual_seed(5))
     assert torch.equal(torch.random.get_rng_state(), before)   # global RNG untouched
@@ -271,7 +272,7 @@ def test_augmentations_keep_shape_dtype_and_are_seeded():
     assert a.min() >= -0.5 - 1e-6 and a.max() <= 0.5 + 1e-6
     # frame-wise: each frame's view depends on that frame only (nothing temporal)
     y = x.clone()
-    y[1:] = torch.rand(3, 64, 64, 3) - 0.5
+    y[1:] = torch.rand(3, 64, 64, 3, generator=g) - 0.5
     assert torch.allclose(aug(y, 5)[0], aug(x, 5)[0], atol=1e-6)
 
 

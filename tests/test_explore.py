@@ -12,7 +12,7 @@ import torch
 
 from agents.dreamer.agent import DreamerV3ICM, DreamerV3P2E, DreamerV3RND
 from agents.dreamer.config import resolve_config
-from agents.dreamer.streams import Imagined
+from agents.dreamer.streams import Imagined, ReplayContext
 from agents.explore import ICM, RND, BatchedMLP, Plan2Explore, RunningMeanStd
 from ood_suite.evaluator.agent import ADAPT_A, PRETRAIN, SCRATCH
 
@@ -147,15 +147,86 @@ def test_plan2explore_reward_is_differentiable_but_not_trained_by_the_actor():
 # --- ICM --------------------------------------------------------------------------------
 def test_icm_inverse_loss_is_mse_and_reward_is_forward_error():
     torch.manual_seed(0)
-    icm = ICM(feat_dim=12, action_dim=2, cfg=tiny_cfg())
-    feat = torch.randn(3, 12)
-    action = torch.rand(3, 2) * 2 - 1
-    traj = Imagined(state={}, feat=feat, action=action, dynamics=None)
+    # a huge clip so the recorded gradients are the loss's own; icm_scale != 1 so the
+    # reward's scale is checked too
+    icm = ICM(feat_dim=12, action_dim=2, cfg=tiny_cfg(grad_clip=1e9, icm_scale=0.7))
+    beta = icm.beta
+    assert beta == 0.2
+    B, T = 2, 5
+    feat = torch.randn(B, T, 12)
+    action = torch.rand(B, T, 2) * 2 - 1
+    is_first = torch.zeros(B, T, dtype=torch.bool)
+    is_first[:, 0] = True
+    is_first[0, 3] = True          # an episode starts inside: (2 -> 3) is no transition
+    ctx = ReplayContext(image=torch.zeros(B, T, 1, 1, 3), action=action, is_first=is_first,
+                        post={}, feat=feat, dynamics=None)
+
+    # the losses, by hand, on the parameters before the update
+    params = dict(icm.named_parameters())
     e = icm.embed(feat)
-    pred = icm.forward_model(torch.cat([e[:-1], action[:-1]], -1))
-    expect = 0.5 * ((pred - e[1:]) ** 2).sum(-1)
-    assert torch.allclose(icm.reward(traj), expect)
-    assert (icm.reward(traj) >= 0).all()
+    valid = torch.ones(B, T - 1)
+    valid[0, 2] = 0.0
+    inv_pred = torch.tanh(icm.inverse(torch.cat([e[:, :-1], e[:, 1:]], -1)))
+    inv_err = ((inv_pred - action[:, :-1]) ** 2).sum(-1)
+    inv_loss = (inv_err * valid).sum() / valid.sum()
+    ed = e.detach()                # the forward loss sees the embedding stop-gradiented
+    fwd_pred = icm.forward_model(torch.cat([ed[:, :-1], action[:, :-1]], -1))
+    fwd_err = 0.5 * ((fwd_pred - ed[:, 1:]) ** 2).sum(-1)
+    fwd_loss = (fwd_err * valid).sum() / valid.sum()
+    # the masked-out transition matters: leaving it in would change the inverse loss
+    assert abs(float((inv_err.mean() - inv_loss).detach())) > 1e-3
+    # and the stop-gradient matters: without it the forward loss would reach the embedding
+    leak = icm.forward_model(torch.cat([e[:, :-1], action[:, :-1]], -1)) - e[:, 1:]
+    g_leak = torch.autograd.grad((leak ** 2).sum(), list(icm.embed.parameters()),
+                                 retain_graph=True)
+    assert any(torch.count_nonzero(g) > 0 for g in g_leak)
+    names = list(params)
+    g_inv = dict(zip(names, torch.autograd.grad(inv_loss, list(params.values()),
+                                                retain_graph=True, allow_unused=True)))
+    g_fwd = dict(zip(names, torch.autograd.grad(fwd_loss, list(params.values()),
+                                                retain_graph=True, allow_unused=True)))
+
+    # the update's gradients, recorded at the optimiser step (which is skipped)
+    seen = {}
+    icm.opt.step = lambda: seen.update(
+        {k: None if p.grad is None else p.grad.clone() for k, p in icm.named_parameters()})
+    m = icm.update(ctx)
+    assert torch.allclose(m["icm_inverse_loss"], inv_loss.detach(), rtol=1e-5, atol=1e-7)
+    assert torch.allclose(m["icm_forward_loss"], fwd_loss.detach(), rtol=1e-5, atol=1e-7)
+    zero = torch.zeros(())
+    for k in names:
+        # total = (1 - beta) * inverse + beta * forward ...
+        gi = zero if g_inv[k] is None else g_inv[k]
+        gf = zero if g_fwd[k] is None else g_fwd[k]
+        assert torch.allclose(seen[k], (1 - beta) * gi + beta * gf, rtol=1e-4, atol=1e-7), k
+        if k.startswith("embed."):
+            # ... and the forward loss does not train the embedding
+            assert seen[k].abs().sum() > 0, k                 # the inverse loss does
+            assert torch.allclose(seen[k], (1 - beta) * gi, rtol=1e-4, atol=1e-7), k
+    # the forward loss through the module's own update: nothing reaches the embedding
+    icm1 = ICM(feat_dim=12, action_dim=2, cfg=tiny_cfg(grad_clip=1e9, icm_beta=1.0))
+    seen.clear()
+    icm1.opt.step = lambda: seen.update(
+        {k: None if p.grad is None else p.grad.clone() for k, p in icm1.named_parameters()})
+    icm1.update(ctx)
+    for k, g in seen.items():
+        if k.startswith("embed."):
+            assert g is None or torch.count_nonzero(g) == 0, k
+        elif k.startswith("forward_model.") and k.endswith("weight"):
+            assert torch.count_nonzero(g) > 0, k
+
+    # the reward: scale * 1/2 ||f(e_t, a_t) - e_{t+1}||^2 on imagined transitions
+    ifeat = torch.randn(4, 3, 12)                    # [H+1, N, F]
+    iaction = torch.rand(4, 3, 2) * 2 - 1
+    traj = Imagined(state={}, feat=ifeat, action=iaction, dynamics=None)
+    with torch.no_grad():
+        ie = icm.embed(ifeat)
+        pred = icm.forward_model(torch.cat([ie[:-1], iaction[:-1]], -1))
+        expect = 0.7 * 0.5 * ((pred - ie[1:]) ** 2).sum(-1)
+        r = icm.reward(traj)
+    assert r.shape == (3, 3)
+    assert torch.allclose(r, expect, rtol=1e-5, atol=1e-8)
+    assert (r > 0).all()
 
 
 # --- each plug learns, inside its agent ----------------------------------------------------

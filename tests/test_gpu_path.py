@@ -52,10 +52,12 @@ def _fingerprint(agent) -> str:
 def test_dreamer_family_updates_are_bitwise_what_they_were(cls, phase):
     """Two fixed-seed updates (a mid-sequence episode start included) give the parameters
     and metrics recorded from the code before this issue: host-sync removal, tensor
-    metrics and the device plumbing change nothing the running jobs compute."""
+    metrics and the device plumbing change nothing the running jobs compute. Bit for bit
+    on the torch build the reference was recorded with; on another build (PyPI's wheel
+    reports 2.13.0 where the CPU wheel reports 2.13.0+cpu; other kernels round
+    differently) the metrics of both updates — the second one's depend on the first's
+    parameters — to float tolerance."""
     ref = _reference()
-    if ref["torch"] != torch.__version__:
-        pytest.skip(f"reference recorded with torch {ref['torch']}")
     agent = cls(OBS, ACT, {"preset": "tiny", "imag_starts": 8}, seed=3)
     agent.begin_phase(phase)
     for i in range(2):
@@ -63,8 +65,13 @@ def test_dreamer_family_updates_are_bitwise_what_they_were(cls, phase):
         batch["is_first"][1, 5] = True
         metrics = agent.train(batch)
     want = ref["updates"][f"{cls.name}/{phase}"]
-    assert metrics == want["metrics"]
-    assert _fingerprint(agent) == want["params"]
+    if ref["torch"] == torch.__version__:
+        assert metrics == want["metrics"]
+        assert _fingerprint(agent) == want["params"]
+    else:
+        assert metrics.keys() == want["metrics"].keys()
+        for k, v in want["metrics"].items():
+            assert metrics[k] == pytest.approx(v, rel=1e-4, abs=1e-6), k
 
 
 def test_job_keys_do_not_depend_on_the_device_or_a_default_precision():
@@ -331,7 +338,7 @@ def test_chunked_imagination_is_the_one_pass_update(phase):
 
 def test_checkpointed_encoder_gives_the_same_gradients():
     agent = DreamSAC(OBS, ACT, {"preset": "tiny"}, seed=0)
-    image = torch.rand(2, 3, 64, 64, 3) - 0.5
+    image = torch.rand(2, 3, 64, 64, 3, generator=torch.Generator().manual_seed(0)) - 0.5
     grads = []
     for flag in (False, True):
         agent.wm.cfg["checkpoint_encoder"] = flag
