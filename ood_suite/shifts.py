@@ -216,10 +216,12 @@ class ModelEditor:
 
     def _set_const(self) -> None:
         # mj_setConst recomputes body_subtreemass (read by the subtreelinvel sensors of
-        # the rewards) but also stat.extent (changes the image) and the cam_*0 fields.
+        # the rewards) but also stat.extent (changes the image), stat.center and the cam_*0
+        # fields: all but the masses put back.
         cams = {f: getattr(self.model, f).copy() for f in ("cam_pos0", "cam_poscom0", "cam_mat0")}
         mujoco.mj_setConst(self.model, self._scratch)
         self.model.stat.extent = self._extent
+        self.model.stat.center[:] = self._center
         for f, v in cams.items():
             getattr(self.model, f)[:] = v
 

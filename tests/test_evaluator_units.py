@@ -13,7 +13,8 @@ from hypothesis import given, settings, strategies as st
 
 import ood_suite
 from ood_suite.evaluator import budgets, protocols
-from ood_suite.evaluator.agent import ADAPT_A, ADAPT_B, EVALUATE, PRETRAIN, SCRATCH, Agent
+from ood_suite.evaluator.agent import (ADAPT_A, ADAPT_B, EVAL, EVALUATE, PRETRAIN, SCRATCH,
+                                       Agent)
 from ood_suite.evaluator.checkpoint import CheckpointError, Checkpoints, verify
 from ood_suite.evaluator.protocols import ConfigError, JobRequest, hashed_config, resolve
 from ood_suite.evaluator.replay import SequenceReplay
@@ -310,11 +311,51 @@ def test_parallel_envs_and_pixels(tmp_path):
     assert res["metrics"]["eval_seeds"] == ood_suite.eval_seeds("OOD/ReacherHard-UnseenView-v0", 3)
 
 
+class ReachingAgent(StatelessRandom):
+    """FetchReach on state observations: in evaluation it drives the gripper straight at
+    the goal (``obs[:3]`` is the gripper's position, ``obs[-3:]`` the desired goal; an action
+    of 1 moves it 5 cm), except in the evaluation episodes listed in ``idle``, where it
+    holds still: the gripper then stays at its start, and every UnseenGoal goal lies
+    0.12-0.15 m from it (goal_band 0.8-1.0 of the 0.15 m range), beyond the 5 cm of
+    ``is_success``. One env, so the episodes come in eval-seed order."""
+
+    idle: tuple[int, ...] = (1,)
+
+    def begin_phase(self, phase, **info):
+        super().begin_phase(phase, **info)
+        self.episode = -1
+
+    def policy(self, obs, is_first, state, mode):
+        if mode != EVAL:
+            return super().policy(obs, is_first, state, mode)
+        assert len(is_first) == 1
+        self.episode += int(is_first[0])
+        obs = np.asarray(obs)
+        action = np.zeros((1, 4), np.float32)
+        if self.episode not in self.idle:
+            action[:, :3] = np.clip((obs[:, -3:] - obs[:, :3]) / 0.05, -1.0, 1.0)
+        return action, state
+
+
 def test_fetch_success_rate_is_reported(tmp_path):
     job = _job(env="OOD/FetchReach-UnseenGoal-v0", protocol="oracle", scratch_steps=20,
                episode_steps=10, eval_episodes=2)
     m = run_job(job, _opts(tmp_path))["metrics"]
-    assert m["success_rate"] is not None and len(m["successes"]) == 2
+    assert len(m["successes"]) == 2 and set(m["successes"]) <= {0.0, 1.0}
+    assert m["success_rate"] == np.mean(m["successes"])
+
+
+def test_fetch_success_rate_is_the_fraction_of_episodes_that_reach_the_goal(tmp_path):
+    """A scripted reacher succeeds in episodes 0 and 2 and idles in 1: exactly 2/3."""
+    job = _job(env="OOD/FetchReach-UnseenGoal-v0", protocol="oracle", scratch_steps=20,
+               episode_steps=10, eval_episodes=3, num_envs=1,
+               agent="test_evaluator_units:ReachingAgent")
+    m = run_job(job, _opts(tmp_path))["metrics"]
+    assert m["successes"] == [1.0, 0.0, 1.0]
+    assert m["success_rate"] == pytest.approx(2 / 3, abs=1e-12)
+    # the reaching episodes end at the goal (dense reward: minus the distance to it), the
+    # idle one 0.12-0.15 m from it
+    assert m["returns"][0] > m["returns"][1] and m["returns"][2] > m["returns"][1]
 
 
 def test_progress_episode_length_comes_from_the_catalog():

@@ -269,10 +269,74 @@ def test_bad_actions_raise(action):
         env.step(action)
 
 
-def test_cli_list_table_and_json():
+def _listed(capsys, *args: str) -> list[dict]:
     from ood_suite.cli import main
-    assert main(["list", "--json"]) == 0
-    assert main(["list", "--variant", "UnseenView"]) == 0
+    capsys.readouterr()
+    assert main(["list", "--json", *args]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+@pytest.mark.parametrize("args, keep", [
+    ((), lambda e: True),
+    (("--variant", "UnseenView"), lambda e: e.variant == "UnseenView"),
+    (("--variant", "HeavyBlock"), lambda e: e.variant == "HeavyBlock"),
+    (("--task", "FetchPush"), lambda e: e.task == "FetchPush"),
+    (("--task", "WalkerWalk", "--variant", "UnseenDist"),
+     lambda e: (e.task, e.variant) == ("WalkerWalk", "UnseenDist")),
+])
+def test_cli_list_filters_by_task_and_variant(capsys, args, keep):
+    from ood_suite.cli import main
+    expected = [e for e in catalog.ENTRIES if keep(e)]
+    rows = _listed(capsys, *args)
+    assert [r["id"] for r in rows] == [e.env_id for e in expected]
+    assert [(r["task"], r["variant"]) for r in rows] == [(e.task, e.variant) for e in expected]
+    # the table lists the same IDs, and only them
+    assert main(["list", *args]) == 0
+    out = capsys.readouterr().out
+    assert f"\n{len(expected)} environments." in out
+    listed = {line.split()[0] for line in out.splitlines() if line.startswith("OOD/")}
+    assert listed == {e.env_id for e in expected}
+
+
+def test_cli_list_rows_are_the_catalog_facts(capsys):
+    (row,) = _listed(capsys, "--task", "WalkerWalk", "--variant", "UnseenGravity")
+    assert row["shift"] == {"gravity_scale": 1.5} and row["axis"] == "gravity"
+    assert row["train_id"] == "OOD/WalkerWalk-Train-v0" and row["source"] == "paper"
+    (row,) = _listed(capsys, "--task", "CheetahRun", "--variant", "UnseenDist")
+    assert row["train_id"] == "OOD/CheetahRun-DistTrain-v0"
+
+
+@pytest.mark.parametrize("args", [("--variant", "Nope"), ("--task", "Walker")])
+def test_cli_list_refuses_an_unknown_task_or_variant(capsys, args):
+    from ood_suite.cli import main
     with pytest.raises(SystemExit) as exc:
-        main(["list", "--variant", "Nope"])
+        main(["list", *args])
     assert exc.value.code == 2
+    assert repr(args[1]) in capsys.readouterr().err
+
+
+def test_cli_show_prints_the_episode_context_of_that_env(capsys):
+    from ood_suite.cli import main
+    capsys.readouterr()
+    assert main(["show", "OOD/WalkerWalk-UnseenGravity-v0", "--seed", "3"]) == 0
+    ctx = json.loads(capsys.readouterr().out)
+    assert ctx["gravity_scale"] == 1.5 and ctx["split"] == "fixed"
+    np.testing.assert_array_equal(ctx["gravity"], [0.0, 0.0, -9.81 * 1.5])
+    # every other shift at its Train value
+    for name in ("friction_scale", "damping_scale", "torso_mass_scale", "azimuth"):
+        assert ctx[name] == (0.0 if name == "azimuth" else 1.0), name
+    # and it is the env's own reset context under that seed
+    env = gym.make("OOD/WalkerWalk-UnseenGravity-v0", obs_mode="state")
+    _, info = env.reset(seed=3)
+    assert ctx == json.loads(json.dumps(info["context"], default=str))
+    env.close()
+
+
+def test_cli_show_refuses_an_unknown_id_by_name(capsys):
+    from ood_suite.cli import main
+    with pytest.raises(SystemExit) as exc:
+        main(["show", "OOD/WalkerWalk-UnseenGravty-v0"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "unknown env ID 'OOD/WalkerWalk-UnseenGravty-v0'" in err
+    assert "OOD/WalkerWalk-UnseenGravity-v0" in err     # the suggestion

@@ -96,6 +96,8 @@ class DMCEnv(OODEnv):
         if self.task == "ReacherHard":
             self._place_reacher_target(ctx)
         mujoco.mj_forward(self.model, self.data)
+        if self.task == "ReacherHard":  # dm_control observed its own target: see the moved one
+            self._obs = self._dm.task.get_observation(self._physics)
         xmat = self.data.cam_xmat[self.camera_id]
         ctx["elevation"] = shifts.camera_elevation(xmat)
         ctx["camera_heading"] = shifts.camera_heading(xmat)
