@@ -142,14 +142,21 @@ def latent_prediction(dyn, post: dict, prev_action) -> dict:
     coordinate); ``explained``, the share of that change the prior's mean predicts
     (1 − ‖m_t − Φ(m_{t−1})‖² / ‖m_t − m_{t−1}‖²; 0: no better than "nothing moves");
     ``kl_prior`` and ``kl_hold``, the KL of the posterior from the prior and from the
-    prior's std around the previous mean."""
+    prior's std around the previous mean. ``explained_q`` and ``explained_p`` split
+    ``explained`` over the two halves of Z: whether the prior's drift (q's change, from
+    p through ∂H/∂p) and its kick (p's change, from the force) each predict the
+    posterior's — the first says whether the encoder lays p out as q's momentum."""
     from agents.dreamsac.world_model import gaussian_kl
     m, s = post["mean"], post["std"]
     pm, ps = dyn.prior_from(m[:, :-1], prev_action[:, 1:])
     now, before = m[:, 1:], m[:, :-1]
-    moved = (now - before) ** 2
+    moved, missed = (now - before) ** 2, (now - pm) ** 2
+    halves = {"q": slice(None, dyn.d), "p": slice(dyn.d, None)}
     return {"move": float(moved.mean().sqrt()),
-            "explained": float(1 - ((now - pm) ** 2).sum() / moved.sum()),
+            "explained": float(1 - missed.sum() / moved.sum()),
+            **{f"move_{k}": float(moved[..., h].mean().sqrt()) for k, h in halves.items()},
+            **{f"explained_{k}": float(1 - missed[..., h].sum() / moved[..., h].sum())
+               for k, h in halves.items()},
             "kl_prior": float(gaussian_kl(now, s[:, 1:], pm, ps).mean()),
             "kl_hold": float(gaussian_kl(now, s[:, 1:], before, ps).mean())}
 
@@ -290,7 +297,8 @@ def main() -> None:
                   f"vs hold {np.mean(row['hold']):7.1f} (gain {gain:+.1f}); "
                   f"{row['seconds_per_update']:.2f} s/update"
                   + (f"; latent move {row['move']:.3f}, explained by the prior "
-                     f"{row['explained']:+.3f}, KL {row['kl_prior']:.1f} (hold "
+                     f"{row['explained']:+.3f} (q {row['explained_q']:+.3f}, p "
+                     f"{row['explained_p']:+.3f}), KL {row['kl_prior']:.1f} (hold "
                      f"{row['kl_hold']:.1f})" if "move" in row else "")
                   + (f"; open loop with the training integrator "
                      f"{np.mean(row['open_loop_train_integrator']):7.1f}"
