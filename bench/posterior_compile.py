@@ -11,7 +11,7 @@ sequence with the backward of a loss on the posterior and the prior, for
   slot attention, the posterior head) under ``torch.compile`` — first-order graphs, so
   inductor takes their backward too,
 
-and checks that both give the same loss and gradients (those with respect to the
+and reports how far apart their loss and gradients are (those with respect to the
 embedding and to the posterior's parameters). Process CPU time, medians; the first
 compiled call (its compile) is reported apart.
 

@@ -27,3 +27,13 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture
+def donated_buffers_on():
+    """torch's default, donated buffers on, for one test whatever an earlier one left (the
+    compiled V derivative turns them off). A config patch, not monkeypatch: undoing a
+    setattr on torch's config module deletes the entry."""
+    import torch._functorch.config as functorch_config
+    with functorch_config.patch(donated_buffer=True):
+        yield

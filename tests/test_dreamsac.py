@@ -497,7 +497,7 @@ def test_exploration_ablations_train(exploration):
     assert ("anneal_w" in m) == (exploration == "symmetry_only")
 
 
-def test_an_update_with_the_compiled_potential_trains(monkeypatch):
+def test_an_update_with_the_compiled_potential_trains(monkeypatch, donated_buffers_on):
     """The `small` preset's compiled V derivative (compile_potential) through a whole
     pretraining update — the world model's prior and the actor's backward, which keeps
     its graph for the critic's — with the same losses as the eager derivative (the
@@ -506,7 +506,8 @@ def test_an_update_with_the_compiled_potential_trains(monkeypatch):
     real = torch.compile
     monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, backend="aot_eager", **kw))
     monkeypatch.setattr(hamiltonian, "_COMPILED", {})
-    losses = {}
+    torch._dynamo.reset()              # compiled here, not taken from an earlier test
+    losses, params = {}, {}
     for compiled in (False, True):
         agent = tiny(ham_separable=True, compile_potential=compiled)
         agent.begin_phase(PRETRAIN)
@@ -515,9 +516,14 @@ def test_an_update_with_the_compiled_potential_trains(monkeypatch):
             m = agent.train(batch(reward=False))
         assert not [c for c in caught if "running it eager" in str(c.message)]
         losses[compiled] = {k: float(v) for k, v in m.items() if k.endswith("loss")}
+        # the parameters after the step: the gradients of the compiled path, too
+        params[compiled] = [p.detach().clone() for p in
+                            [*agent.wm.parameters(), *agent.behavior.parameters()]]
     assert "actor_loss" in losses[True] and "dyn_loss" in losses[True]
     for k, v in losses[False].items():
         assert losses[True][k] == pytest.approx(v, rel=1e-4, abs=1e-6), k
+    for a, b in zip(params[False], params[True]):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
 def test_symmetry_stream_switches_from_rnd_to_dH():

@@ -58,7 +58,8 @@ def test_dreamer_family_updates_are_bitwise_what_they_were(cls, phase):
     differently) the metrics of both updates — the second one's depend on the first's
     parameters — to float tolerance."""
     ref = _reference()
-    agent = cls(OBS, ACT, {"preset": "tiny", "imag_starts": 8}, seed=3)
+    # the reference is the CPU's: on a GPU box auto would pick CUDA (TF32, other kernels)
+    agent = cls(OBS, ACT, {"preset": "tiny", "imag_starts": 8, "device": "cpu"}, seed=3)
     agent.begin_phase(phase)
     for i in range(2):
         batch = synthetic_batch(2, 8, seed=i, reward=phase != PRETRAIN)

@@ -418,17 +418,16 @@ def test_compiled_potential_matches_eager(monkeypatch):
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-6), float((a - b).abs().max())
 
 
-def test_the_compiled_potential_backpropagates_with_retain_graph(monkeypatch):
+def test_the_compiled_potential_backpropagates_with_retain_graph(monkeypatch, donated_buffers_on):
     """The actor's loss is backpropagated with retain_graph (it shares the critic's forward
     with the critic's loss): the compiled derivative's backward must allow it — with
     torch's donated buffers on, a backward compiled with its forward runs only once, and
     version 10's `cpu` job failed at its first update."""
-    import torch._functorch.config as functorch_config
     from agents.dreamsac import hamiltonian
     real = torch.compile
     monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, backend="aot_eager", **kw))
     monkeypatch.setattr(hamiltonian, "_COMPILED", {})
-    monkeypatch.setattr(functorch_config, "donated_buffer", True)      # torch's default
+    torch._dynamo.reset()              # compiled here, not taken from an earlier test
     H = SeparableHamiltonian(layers=1, width=16, n_rbf=4, compile=True)
     q = random_slots(batch=4)[0].requires_grad_(True)
     with warnings.catch_warnings(record=True) as caught:

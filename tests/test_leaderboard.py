@@ -520,7 +520,8 @@ def test_integrator_report_on_a_separable_model():
     from leaderboard.table10 import integrator_report
     obs = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
     act = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
-    agent = DreamSAC(obs, act, {"preset": "tiny", "ham_separable": True}, seed=0)
+    agent = DreamSAC(obs, act, {"preset": "tiny", "ham_separable": True, "device": "cpu"},
+                     seed=0)
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (1, 6, 64, 64, 3), dtype=np.uint8)
     actions = rng.uniform(-1, 1, (1, 5, 1)).astype(np.float32)

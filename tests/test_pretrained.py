@@ -35,7 +35,8 @@ PROV = dict(command="ood-eval --agent oracle ...", commit="0" * 40, agent_versio
 def _trained_like(seed: int = 0, preset: str = "tiny") -> DreamerV3:
     """A DreamerV3 whose every weight is perturbed: zero-initialised heads and LayerNorm
     gains at 1 would hide a tensor loaded into the wrong place."""
-    agent = Oracle(OBS, ACT, {"preset": preset}, seed=seed)
+    # on the CPU wherever the tests run: exact comparisons, CPU-made perturbations
+    agent = Oracle(OBS, ACT, {"preset": preset, "device": "cpu"}, seed=seed)
     g = torch.Generator().manual_seed(seed + 1)
     with torch.no_grad():
         for p in list(agent.wm.parameters()) + list(agent.behavior.parameters()):
@@ -77,7 +78,7 @@ def weights(tmp_path) -> tuple[str, DreamerV3]:
 # -- export -> load ---------------------------------------------------------------------------
 def test_exported_policy_acts_exactly_as_the_full_agent(weights):
     path, full = weights
-    pre = Pretrained(OBS, ACT, {"weights": path}, seed=3)
+    pre = Pretrained(OBS, ACT, {"weights": path, "device": "cpu"}, seed=3)
     obs, first = _episodes(0)
     want = _actions(full, obs, first)
     got = _actions(pre, obs, first)
@@ -196,8 +197,10 @@ def test_float16_export_halves_the_file_and_barely_moves_the_actions(tmp_path):
     f16 = export_policy(src, str(tmp_path / "a16.pt"), dtype="float16", **PROV)
     assert f16["bytes"] < 0.6 * f32["bytes"]
     obs, first = _episodes(1)
-    a32 = _actions(Pretrained(OBS, ACT, {"weights": str(tmp_path / "a32.pt")}), obs, first)
-    a16 = _actions(Pretrained(OBS, ACT, {"weights": str(tmp_path / "a16.pt")}), obs, first)
+    a32 = _actions(Pretrained(OBS, ACT, {"weights": str(tmp_path / "a32.pt"), "device": "cpu"}),
+                   obs, first)
+    a16 = _actions(Pretrained(OBS, ACT, {"weights": str(tmp_path / "a16.pt"), "device": "cpu"}),
+                   obs, first)
     # tiny preset: rounding each weight to 11 significant bits moves the actions by < 1e-3
     # (measured: max 6.6e-4, mean 1.9e-4). Not so in general: with the small preset's
     # 32 x 32 latents the same export flipped the posterior's argmax classes and moved
