@@ -146,6 +146,7 @@ def test_shift_changes_only_its_own_fields(e, train_envs):
         assert m1.nbody == m0.nbody + 2 and len(set(m1.body_mass[obj])) == 1
         geoms = [mujoco.mj_name2id(m1, mujoco.mjtObj.mjOBJ_GEOM, f"object{i}") for i in range(3)]
         assert (m1.geom_friction[geoms] == m1.geom_friction[geoms[0]]).all()
+        shifted.close()
         return
     changed = {f for f in a if not np.array_equal(a[f], b[f], equal_nan=True)}
     claimed, rows = _claims(e, train.model)

@@ -92,12 +92,13 @@ class DMCEnv(OODEnv):
         # dm_control keeps its own RandomState: reseed it from this env's generator so
         # reset(seed=s) fixes the initial state too.
         self._dm.task._random = np.random.RandomState(self._seed_from_rng())
-        self._obs = self._dm.reset().observation
+        self._dm.reset()
         if self.task == "ReacherHard":
             self._place_reacher_target(ctx)
         mujoco.mj_forward(self.model, self.data)
-        if self.task == "ReacherHard":  # dm_control observed its own target: see the moved one
-            self._obs = self._dm.task.get_observation(self._physics)
+        # observed after the suite's own edits (Reacher's target), as step() observes:
+        # dm_control's reset observation predates them
+        self._obs = self._dm.task.get_observation(self._physics)
         xmat = self.data.cam_xmat[self.camera_id]
         ctx["elevation"] = shifts.camera_elevation(xmat)
         ctx["camera_heading"] = shifts.camera_heading(xmat)
