@@ -31,9 +31,9 @@ def one_torch_thread():
 
 @pytest.fixture
 def donated_buffers_on():
-    """torch's default, donated buffers on, for one test whatever an earlier one left (the
-    compiled V derivative turns them off). A config patch, not monkeypatch: undoing a
-    setattr on torch's config module deletes the entry."""
+    """Donated buffers on (torch's default outside Meta's builds) for one test: the case
+    in which a compiled backward may run only once. A config patch, not monkeypatch:
+    undoing a setattr on torch's config module deletes the entry."""
     import torch._functorch.config as functorch_config
     with functorch_config.patch(donated_buffer=True):
         yield

@@ -499,9 +499,11 @@ def test_exploration_ablations_train(exploration):
 
 def test_an_update_with_the_compiled_potential_trains(monkeypatch, donated_buffers_on):
     """The `small` preset's compiled V derivative (compile_potential) through a whole
-    pretraining update — the world model's prior and the actor's backward, which keeps
-    its graph for the critic's — with the same losses as the eager derivative (the
-    ``aot_eager`` backend: dynamo and AOTAutograd, no C++ kernels to wait for)."""
+    pretraining update — the world model's prior and the actor's backward — with the
+    same losses as the eager derivative (the ``aot_eager`` backend: dynamo and
+    AOTAutograd, no C++ kernels to wait for). With torch's donated buffers on, a
+    compiled backward may run only once: an actor's backward that kept its graph for the
+    critic's (version 10's order) fails here."""
     from agents.dreamsac import hamiltonian
     real = torch.compile
     monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, backend="aot_eager", **kw))

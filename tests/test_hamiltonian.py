@@ -418,27 +418,27 @@ def test_compiled_potential_matches_eager(monkeypatch):
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-6), float((a - b).abs().max())
 
 
-def test_the_compiled_potential_backpropagates_with_retain_graph(monkeypatch, donated_buffers_on):
-    """The actor's loss is backpropagated with retain_graph (it shares the critic's forward
-    with the critic's loss): the compiled derivative's backward must allow it — with
-    torch's donated buffers on, a backward compiled with its forward runs only once, and
-    version 10's `cpu` job failed at its first update."""
+def test_the_compiled_potential_leaves_torchs_settings_alone(monkeypatch, donated_buffers_on):
+    """Building and running the compiled derivative changes no process-wide torch setting
+    (version 10 turned donated buffers off for the whole process so that the actor's
+    backward could keep its graph; the backbone now runs the critic's backward first)."""
+    import torch._functorch.config as functorch_config
     from agents.dreamsac import hamiltonian
     real = torch.compile
     monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, backend="aot_eager", **kw))
     monkeypatch.setattr(hamiltonian, "_COMPILED", {})
     torch._dynamo.reset()              # compiled here, not taken from an earlier test
+    before = functorch_config.save_config()
     H = SeparableHamiltonian(layers=1, width=16, n_rbf=4, compile=True)
     q = random_slots(batch=4)[0].requires_grad_(True)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         v, d = H.potential_and_grad(q)
     assert not [c for c in caught if "running it eager" in str(c.message)]   # compiled
-    loss = v.sum() + d.square().sum()
-    loss.backward(retain_graph=True)
-    first = q.grad.clone()
-    loss.backward()
-    assert torch.allclose(q.grad, 2 * first) and float(first.abs().sum()) > 0
+    (v.sum() + d.square().sum()).backward()
+    assert float(q.grad.abs().sum()) > 0
+    assert functorch_config.save_config() == before
+    assert functorch_config.donated_buffer
 
 
 def test_a_failed_compile_falls_back_to_eager_with_a_warning(monkeypatch):

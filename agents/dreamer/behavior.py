@@ -226,8 +226,12 @@ class Behavior(nn.Module):
         self.actor_opt.zero_grad(set_to_none=True)
         self.critic_opt.zero_grad(set_to_none=True)
         with record_function("behavior/backward"):
-            actor_loss.backward(inputs=actor_params, retain_graph=True)
-            critic_loss.backward(inputs=critic_params)
+            # the critic's first: its backward (only to the critic's parameters) never
+            # enters the imagined trajectory, so the trajectory's graph — a compiled
+            # backward among it, which torch lets run only once (DreamSAC's V
+            # derivative) — is backpropagated once, by the actor's, which keeps nothing
+            critic_loss.backward(inputs=critic_params, retain_graph=True)
+            actor_loss.backward(inputs=actor_params)
         metrics["actor_grad_norm"] = nn.utils.clip_grad_norm_(actor_params, cfg["grad_clip"])
         for k in active:   # each critic is clipped on its own
             norm = nn.utils.clip_grad_norm_(list(self.critics[k].net.parameters()), cfg["grad_clip"])

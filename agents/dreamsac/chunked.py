@@ -201,9 +201,11 @@ class ChunkedBehavior(Behavior):
         with record_function("behavior/backward"):
             if scales is None:
                 critic_loss = self._critic_loss(feat, rets, w, active, metrics, outs)
-                actor_loss.backward(inputs=list(self.actor.parameters()), retain_graph=True)
+                # the critic's first, as the backbone's (agents/dreamer/behavior.py)
                 critic_loss.backward(inputs=[p for k in active
-                                             for p in self.critics[k].net.parameters()])
+                                             for p in self.critics[k].net.parameters()],
+                                     retain_graph=True)
+                actor_loss.backward(inputs=list(self.actor.parameters()))
             else:
                 actor_loss.backward(inputs=list(self.actor.parameters()))
         return actor_loss.detach(), ent.detach().mean()

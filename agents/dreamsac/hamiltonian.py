@@ -352,15 +352,6 @@ def _compiled_potential_and_grad():
     compiled = torch.compile(fn)
     config = torch._functorch.config
     known = getattr(config, "_config", {})
-    if "donated_buffer" in known:
-        # No donated buffers, process-wide: with them a backward compiled with its forward
-        # (below) may run only once — torch checks the global setting when the backward
-        # runs, so a patch around the compile does not do — and the actor's loss is
-        # backpropagated with retain_graph (its graph shares the critic's forward with the
-        # critic's loss; agents/dreamer/behavior.py): a `cpu` job of version 10 failed at
-        # its first update with "compiled with non-empty donated buffers" (issue 17).
-        # They only save memory.
-        config.donated_buffer = False
     # the backward compiled with the forward, inside the try below (by default it is
     # compiled lazily at the first backward, where a failure would stop the job)
     lowering = "force_non_lazy_backward_lowering" in known
