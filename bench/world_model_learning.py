@@ -145,20 +145,44 @@ def latent_prediction(dyn, post: dict, prev_action) -> dict:
     prior's std around the previous mean. ``explained_q`` and ``explained_p`` split
     ``explained`` over the two halves of Z: whether the prior's drift (q's change, from
     p through ∂H/∂p) and its kick (p's change, from the force) each predict the
-    posterior's — the first says whether the encoder lays p out as q's momentum."""
+    posterior's — the first says whether the encoder lays p out as q's momentum.
+    ``velocity_in_p`` asks the same of any linear read-out: the held-out R² of q's change
+    per frame fitted linearly from the previous p (``velocity_in_q``: from the previous
+    q, the baseline a latent without momentum also has)."""
     from agents.dreamsac.world_model import gaussian_kl
     m, s = post["mean"], post["std"]
     pm, ps = dyn.prior_from(m[:, :-1], prev_action[:, 1:])
     now, before = m[:, 1:], m[:, :-1]
     moved, missed = (now - before) ** 2, (now - pm) ** 2
     halves = {"q": slice(None, dyn.d), "p": slice(dyn.d, None)}
-    return {"move": float(moved.mean().sqrt()),
+    dq = now[..., halves["q"]] - before[..., halves["q"]]
+    return {"velocity_in_p": linear_r2(before[..., halves["p"]], dq),
+            "velocity_in_q": linear_r2(before[..., halves["q"]], dq),
+            "move": float(moved.mean().sqrt()),
             "explained": float(1 - missed.sum() / moved.sum()),
             **{f"move_{k}": float(moved[..., h].mean().sqrt()) for k, h in halves.items()},
             **{f"explained_{k}": float(1 - missed[..., h].sum() / moved[..., h].sum())
                for k, h in halves.items()},
             "kl_prior": float(gaussian_kl(now, s[:, 1:], pm, ps).mean()),
             "kl_hold": float(gaussian_kl(now, s[:, 1:], before, ps).mean())}
+
+
+def linear_r2(x, y) -> float:
+    """R² of y ``[B, T, N, d]`` from x by least squares (with a bias), fitted on the
+    first half of the B sequences and scored on the rest (an in-sample fit of 33
+    coefficients to a few hundred rows would show a share that is not there)."""
+    import torch
+    half = x.shape[0] // 2
+    if half == 0:
+        return float("nan")
+    def rows(t):
+        return t.reshape(-1, t.shape[-1]).double()
+    x_fit, y_fit = rows(x[:half]), rows(y[:half])
+    x_test, y_test = rows(x[half:]), rows(y[half:])
+    ones = lambda t: torch.cat([t, torch.ones_like(t[:, :1])], 1)
+    w = torch.linalg.lstsq(ones(x_fit), y_fit).solution
+    missed = (y_test - ones(x_test) @ w).square().sum()
+    return float(1 - missed / (y_test - y_test.mean(0)).square().sum())
 
 
 def generators(agent) -> list:
@@ -299,7 +323,9 @@ def main() -> None:
                   + (f"; latent move {row['move']:.3f}, explained by the prior "
                      f"{row['explained']:+.3f} (q {row['explained_q']:+.3f}, p "
                      f"{row['explained_p']:+.3f}), KL {row['kl_prior']:.1f} (hold "
-                     f"{row['kl_hold']:.1f})" if "move" in row else "")
+                     f"{row['kl_hold']:.1f}); q's change read linearly from p: R² "
+                     f"{row['velocity_in_p']:+.3f} (from q {row['velocity_in_q']:+.3f})"
+                     if "move" in row else "")
                   + (f"; open loop with the training integrator "
                      f"{np.mean(row['open_loop_train_integrator']):7.1f}"
                      if "open_loop_train_integrator" in row else ""), flush=True)
