@@ -18,7 +18,8 @@ updates on held-out episodes:
   below ``hold``. For DreamSAC also ``open_loop_train_integrator``: the same with the
   integrator its prior is trained with (Euler);
 - DreamSAC's prior one step ahead in latent space (:func:`latent_prediction`): how much
-  of the posterior mean's change per frame its prior predicts.
+  of the posterior mean's change per frame its prior predicts; and over the whole
+  held-out episodes (:func:`momentum_check`) whether p carries q's velocity at all.
 
 An agent may be a variant, ``NAME:KEY=VALUE,...`` (its config overrides, ``--set``'s
 values), e.g. ``--agents dreamsac dreamsac:max_std=0.3``: variants of one agent are
@@ -145,26 +146,39 @@ def latent_prediction(dyn, post: dict, prev_action) -> dict:
     prior's std around the previous mean. ``explained_q`` and ``explained_p`` split
     ``explained`` over the two halves of Z: whether the prior's drift (q's change, from
     p through ∂H/∂p) and its kick (p's change, from the force) each predict the
-    posterior's — the first says whether the encoder lays p out as q's momentum.
-    ``velocity_in_p`` asks the same of any linear read-out: the held-out R² of q's change
-    per frame fitted linearly from the previous p (``velocity_in_q``: from the previous
-    q, the baseline a latent without momentum also has)."""
+    posterior's — the first says whether the encoder lays p out as q's momentum."""
     from agents.dreamsac.world_model import gaussian_kl
     m, s = post["mean"], post["std"]
     pm, ps = dyn.prior_from(m[:, :-1], prev_action[:, 1:])
     now, before = m[:, 1:], m[:, :-1]
     moved, missed = (now - before) ** 2, (now - pm) ** 2
     halves = {"q": slice(None, dyn.d), "p": slice(dyn.d, None)}
-    dq = now[..., halves["q"]] - before[..., halves["q"]]
-    return {"velocity_in_p": linear_r2(before[..., halves["p"]], dq),
-            "velocity_in_q": linear_r2(before[..., halves["q"]], dq),
-            "move": float(moved.mean().sqrt()),
+    return {"move": float(moved.mean().sqrt()),
             "explained": float(1 - missed.sum() / moved.sum()),
             **{f"move_{k}": float(moved[..., h].mean().sqrt()) for k, h in halves.items()},
             **{f"explained_{k}": float(1 - missed[..., h].sum() / moved[..., h].sum())
                for k, h in halves.items()},
             "kl_prior": float(gaussian_kl(now, s[:, 1:], pm, ps).mean()),
             "kl_hold": float(gaussian_kl(now, s[:, 1:], before, ps).mean())}
+
+
+def momentum_check(agent, data: dict, skip: int) -> dict:
+    """Does DreamSAC's posterior carry q's velocity in p, as a Hamiltonian state must?
+    Over whole held-out episodes (their first ``skip`` frames left out: the filter's
+    start), the held-out R² of q's change per frame (of the posterior mean) read
+    linearly from the previous p (``velocity_in_p``), from the previous q
+    (``velocity_in_q``) and from the previous change of q (``velocity_in_last_change``:
+    how much of it any state could carry — a finite difference has it)."""
+    import torch
+    dyn = agent.wm.dynamics
+    with torch.no_grad():
+        post, _, _ = agent.wm.observe(data)
+    m = post["mean"][:, skip:]
+    q, p = m[..., :dyn.d], m[..., dyn.d:]
+    dq = q[:, 1:] - q[:, :-1]
+    return {"velocity_in_p": linear_r2(p[:, :-1], dq),
+            "velocity_in_q": linear_r2(q[:, :-1], dq),
+            "velocity_in_last_change": linear_r2(dq[:, :-1], dq[:, 1:])}
 
 
 def linear_r2(x, y) -> float:
@@ -298,6 +312,7 @@ def main() -> None:
     # held-out chunks: from the episode start (the walker upright) and from the middle
     checks = [held_out_batch(held, args.context + args.horizon, s)
               for s in (0, args.episode_length // 2)]
+    whole = held_out_batch(held, args.episode_length, 0)     # whole episodes
     rng = np.random.default_rng(args.seed)
     rows: dict[str, list] = {n: [] for n in agents}
     seconds = {n: 0.0 for n in agents}
@@ -314,6 +329,8 @@ def main() -> None:
             row = {k: (float(np.mean([e[k] for e in evals])) if k in ("recon", "mean_image")
                        else np.mean([e[k] for e in evals], 0).tolist()) for k in evals[0]}
             row.update(updates=updates, seconds_per_update=seconds[n] / max(updates, 1))
+            if "move" in row:       # DreamSAC: over the whole held-out episodes
+                row.update(momentum_check(agent, preprocess(whole, agent.device), args.context))
             rows[n].append(row)
             gain = np.mean(np.array(row["hold"]) - np.array(row["open_loop"]))
             print(f"{n:14s} {updates:5d} updates: recon {row['recon']:7.1f} (mean frame "
@@ -324,7 +341,8 @@ def main() -> None:
                      f"{row['explained']:+.3f} (q {row['explained_q']:+.3f}, p "
                      f"{row['explained_p']:+.3f}), KL {row['kl_prior']:.1f} (hold "
                      f"{row['kl_hold']:.1f}); q's change read linearly from p: R² "
-                     f"{row['velocity_in_p']:+.3f} (from q {row['velocity_in_q']:+.3f})"
+                     f"{row['velocity_in_p']:+.3f} (from q {row['velocity_in_q']:+.3f}, "
+                     f"from its last change {row['velocity_in_last_change']:+.3f})"
                      if "move" in row else "")
                   + (f"; open loop with the training integrator "
                      f"{np.mean(row['open_loop_train_integrator']):7.1f}"
