@@ -116,6 +116,40 @@ def test_dyn_to_encoder_must_be_a_share(bad):
         resolve_config({"preset": "tiny", "dyn_to_encoder": bad})
 
 
+@pytest.mark.parametrize("over", [{"drift_to_encoder": "0.5"}, {"drift_to_encoder": 1.5},
+                                  {"drift_to_encoder": 0.5, "ham_separable": False},
+                                  {"drift_to_encoder": 0.5, "ham_separable": True,
+                                   "train_integrator": "leapfrog"}])
+def test_drift_to_encoder_is_a_share_of_an_analytic_euler_drift(over):
+    with pytest.raises(ValueError, match="drift_to_encoder"):
+        resolve_config({"preset": "tiny", **over})
+
+
+def test_drift_to_encoder_trains_p_through_the_drift_alone():
+    """The share drift_to_encoder of the gradient of L_dyn's q part reaches the
+    posterior's p_{t−1}, none its q_{t−1}; the losses' values and the prior's gradient are
+    those without it."""
+    def run(share):
+        wm = tiny(ham_separable=True, drift_to_encoder=share).wm
+        post, prior, _ = wm.observe(preprocess(batch(), "cpu"))
+        dyn, rep, _ = wm.kl_losses(post, prior)
+        dyn = dyn.mean()
+        d = wm.dynamics.d
+        (g,) = torch.autograd.grad(dyn, post["mean"], retain_graph=True, allow_unused=True)
+        g = torch.zeros_like(post["mean"]) if g is None else g
+        ham = list(wm.dynamics.ham.parameters()) + list(wm.dynamics.prior_std.parameters())
+        return (float(dyn), float(rep.mean()), float(g[..., :d].abs().sum()),
+                g[..., d:].abs().sum((0, 2, 3)), _grads(dyn, ham))
+    off, half, full = run(0.0), run(0.5), run(1.0)
+    assert off[:2] == half[:2] == full[:2]                    # the same values
+    assert off[2] == half[2] == full[2] == 0.0                # never through q_{t−1}
+    assert float(off[3].sum()) == 0.0 and float(full[3].sum()) > 0
+    assert torch.allclose(half[3], 0.5 * full[3], rtol=1e-4)
+    # the last step's p predicts nothing in the sequence: no gradient reaches it
+    assert float(full[3][-1]) == 0.0
+    assert off[4] == pytest.approx(full[4], rel=1e-6)         # the prior trains as before
+
+
 def test_the_default_posterior_is_bounded():
     """Version 6: unbounded, the posterior's scale diverged in pretraining (issue 17)."""
     assert resolve_config({"preset": "small"})["post_bound"] == 5.0

@@ -52,6 +52,11 @@ DEFAULTS.update({
     # trains the prior only, versions 7–10: at 1 it dominated the encoder's gradient and
     # collapsed the posterior)
     "dyn_to_encoder": 0.0,
+    # the share of the gradient of L_dyn's q part that reaches the encoder's p_{t−1}
+    # through the Euler drift alone, in [0, 1] (a separable H, Euler training); 0: none,
+    # versions ≤ 10. Without it nothing trains p to carry q's velocity (bench/README.md,
+    # "Does the posterior's p carry q's velocity?")
+    "drift_to_encoder": 0.0,
     # the prior flows the posterior's mean of Z_{t−1}, imagination starts from it and
     # the real |ΔH| is taken between means (False: the sample, versions ≤ 8). A
     # Hamiltonian flow keeps phase-space volume, so it cannot shrink a sample's noise:
@@ -129,6 +134,12 @@ def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None =
     share = out["dyn_to_encoder"]
     if share is None or not 0.0 <= share <= 1.0:
         raise ValueError(f"dyn_to_encoder must be a number in [0, 1], got {share!r}")
+    drift = out["drift_to_encoder"]
+    if drift is None or not 0.0 <= drift <= 1.0:
+        raise ValueError(f"drift_to_encoder must be a number in [0, 1], got {drift!r}")
+    if drift and not (out["ham_separable"] and out["train_integrator"] == "euler"):
+        raise ValueError("drift_to_encoder needs ham_separable=true and "
+                         "train_integrator=euler (its drift is the analytic Euler one)")
     if out["prior_from_mean"] is None:
         raise ValueError("prior_from_mean must be true or false, got None")
     if out["slot_dim"] % 2:

@@ -36,7 +36,10 @@ L_dyn's gradient reach the encoder through Z_{t−1} too (1: DreamerV3's path, v
 reconstruction's on the encoder at initialisation, and the posterior collapsed to one
 frame-independent point (bench/dreamsac_loss_share.py; BENCHMARK.md, "Budgets"); at a
 share of 0.2 it still stills the posterior's motion (bench/README.md, "Why DreamSAC's
-prior does not predict").
+prior does not predict"). ``drift_to_encoder`` > 0 lets a share of the gradient of
+L_dyn's q part reach p_{t−1} alone, through the Euler drift q_{t−1} + Δt ∂T/∂p(p_{t−1})
+(a separable H): the one signal that asks p to carry q's velocity, which nothing else
+in the loss does (the same bench's momentum check).
 """
 from __future__ import annotations
 
@@ -117,6 +120,7 @@ class SlotHamiltonianDynamics(nn.Module):
         self.post_bound = cfg["post_bound"]
         self.dyn_to_encoder = cfg["dyn_to_encoder"]
         self.prior_from_mean = cfg["prior_from_mean"]
+        self.drift_to_encoder = cfg["drift_to_encoder"]
         self.train_integrator = cfg["train_integrator"]
         self.imag_integrator = cfg["imag_integrator"]
         self.imag_noise = bool(cfg["imag_noise"])
@@ -276,9 +280,17 @@ class SlotHamiltonianDynamics(nn.Module):
         # prior of every step from the previous posterior (its mean, or with
         # prior_from_mean=False its sample), batched over B×T; the share dyn_to_encoder
         # of L_dyn's gradient reaches the encoder through it (module doc)
-        prev_z = torch.cat([z0.unsqueeze(1), self.flow_state(post)["z"][:, :-1]], 1)
-        prev_z = scale_gradient(prev_z, self.dyn_to_encoder)
+        flowed = torch.cat([z0.unsqueeze(1), self.flow_state(post)["z"][:, :-1]], 1)
+        prev_z = scale_gradient(flowed, self.dyn_to_encoder)
         mean, std = self.prior_from(prev_z, prev_action)
+        if self.drift_to_encoder:
+            # q's Euler drift once more, the same values, from the p the encoder gave:
+            # the share drift_to_encoder of L_dyn's gradient on the predicted q trains
+            # p_{t−1} to carry q's change (q_{t−1} and the force stay as dyn_to_encoder
+            # has them: a still latent cannot lower this term)
+            p_prev = scale_gradient(flowed[..., self.d:], self.drift_to_encoder)
+            drift = prev_z[..., :self.d].float() + self.ham.dt * self.ham.H.kinetic_grad(p_prev)
+            mean = torch.cat([drift, mean[..., self.d:]], -1)
         first = is_first.to(torch.bool).view(b, t, 1, 1)
         mean = torch.where(first, torch.zeros_like(mean), mean)
         std = torch.where(first, torch.ones_like(std), std)
