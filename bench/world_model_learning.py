@@ -183,8 +183,8 @@ def momentum_check(agent, data: dict, skip: int) -> dict:
 
 def linear_r2(x, y) -> float:
     """R² of y ``[B, T, N, d]`` from x by least squares (with a bias), fitted on the
-    first half of the B sequences and scored on the rest (an in-sample fit of 33
-    coefficients to a few hundred rows would show a share that is not there)."""
+    first half of the B sequences and scored on the rest (an in-sample fit of d + 1
+    coefficients per output would show a share that is not there)."""
     import torch
     half = x.shape[0] // 2
     if half == 0:

@@ -37,3 +37,18 @@ def donated_buffers_on():
     import torch._functorch.config as functorch_config
     with functorch_config.patch(donated_buffer=True):
         yield
+
+
+@pytest.fixture
+def load_bench():
+    """A script of bench/ as a module (bench/ is no package): ``load_bench("gpu_check")``."""
+    import importlib.util
+    import os
+
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(
+            name, os.path.join(os.path.dirname(__file__), "..", "bench", f"{name}.py"))
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+    return load

@@ -1,22 +1,12 @@
 """Helpers of the benches whose figures are in bench/README.md."""
 from __future__ import annotations
-import importlib.util
-import os
 import torch
 
 
-def _bench(name: str):
-    spec = importlib.util.spec_from_file_location(
-        name, os.path.join(os.path.dirname(__file__), "..", "bench", f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_linear_r2_is_held_out():
+def test_linear_r2_is_held_out(load_bench):
     """bench/world_model_learning.py's read-out of q's change from p: near 1 where y is a
     linear map of x, near 0 (not the in-sample fit's positive share) where it is not."""
-    r2 = _bench("world_model_learning").linear_r2
+    r2 = load_bench("world_model_learning").linear_r2
     g = torch.Generator().manual_seed(0)
     x = torch.randn(4, 30, 6, 16, generator=g)
     w = torch.randn(16, 16, generator=g)

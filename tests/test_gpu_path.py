@@ -349,14 +349,10 @@ def test_checkpointed_encoder_gives_the_same_gradients():
     assert all(torch.equal(a, b) for a, b in zip(*grads))
 
 
-def test_gpu_check_runs_its_checks_on_the_cpu(capsys):
+def test_gpu_check_runs_its_checks_on_the_cpu(capsys, load_bench):
     """bench/gpu_check.py's logic, tiny preset on the CPU (the GPU run differs only in
     the device and the preset); without CUDA and without --device it says so and exits 0."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location(
-        "gpu_check", os.path.join(os.path.dirname(__file__), "..", "bench", "gpu_check.py"))
-    gpu_check = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(gpu_check)
+    gpu_check = load_bench("gpu_check")
     assert gpu_check.main(["--device", "cpu", "--dry", "--updates", "1",
                            "--skip-eval", "--skip-ray"]) == 0
     out = capsys.readouterr().out
