@@ -80,8 +80,10 @@ class DreamSAC(DreamerAgent):
     # 9: the prior flows the posterior's mean, not its sample (prior_from_mean; a
     # volume-keeping flow carried the sample's noise into every prediction). 10: the
     # `small` preset compiles V's derivative (compile_potential; the same numbers to
-    # float rounding, in other kernels).
-    version = "10"
+    # float rounding, in other kernels). 11: the `small` preset lets L_dyn's q part train
+    # the posterior's p through the Euler drift (drift_to_encoder = 1; version 10's p
+    # carried none of q's velocity, and its cpu Train score was below random).
+    version = "11"
 
     behavior_class = DreamSACBehavior
     resolve_config = staticmethod(resolve_config)

@@ -54,8 +54,9 @@ DEFAULTS.update({
     "dyn_to_encoder": 0.0,
     # the share of the gradient of L_dyn's q part that reaches the encoder's p_{t−1}
     # through the Euler drift alone, in [0, 1] (a separable H, Euler training); 0: none,
-    # versions ≤ 10. Without it nothing trains p to carry q's velocity (bench/README.md,
-    # "Does the posterior's p carry q's velocity?")
+    # versions ≤ 10 and the presets whose H is not separable; 1 at `small` (version 11).
+    # Without it nothing trains p to carry q's velocity (bench/README.md, "Does the
+    # posterior's p carry q's velocity?")
     "drift_to_encoder": 0.0,
     # the prior flows the posterior's mean of Z_{t−1}, imagination starts from it and
     # the real |ΔH| is taken between means (False: the sample, versions ≤ 8). A
@@ -92,20 +93,23 @@ _TINY.update({"resnet_width": 8, "resnet_stages": 2, "slot_in": 16, "num_slots":
               "slot_dim": 16, "slot_iters": 3, "slot_mlp": 16, "ham_width": 16,
               "ham_layers": 1, "ham_heads": 2, "ham_rbf": 4, "ham_separable": False,
               "ac_units": 16, "ac_layers": 1, "vr_frames": 4, "imag_chunk": None,
-              "checkpoint_encoder": False, "compile_potential": False})
+              "checkpoint_encoder": False, "compile_potential": False,
+              "drift_to_encoder": 0.0})
 _SMALL = dict(base.PRESETS["small"])
 _SMALL.update({"resnet_width": 16, "resnet_stages": 2, "slot_in": 64, "num_slots": 6,
                "slot_dim": 128, "slot_iters": 3, "slot_mlp": 128, "ham_width": 32,
                "ham_layers": 1, "ham_heads": 4, "ham_rbf": 8, "ham_separable": True,
                "ac_units": 256, "ac_layers": 2, "vr_frames": 16, "imag_chunk": None,
-               "checkpoint_encoder": False, "compile_potential": True})
+               "checkpoint_encoder": False, "compile_potential": True,
+               "drift_to_encoder": 1.0})
 _PAPER = dict(base.PRESETS["paper"])
 _PAPER.update({"resnet_width": 64, "resnet_stages": 2, "slot_in": 128, "num_slots": 6,
                "slot_dim": 128, "slot_iters": 3, "slot_mlp": 256, "ham_width": 128,
                "ham_layers": 4, "ham_heads": 4, "ham_rbf": 16, "ham_separable": False,
                "ac_units": 256,
                "ac_layers": 4, "vr_frames": 50, "imag_chunk": 128,
-               "checkpoint_encoder": True, "compile_potential": False})
+               "checkpoint_encoder": True, "compile_potential": False,
+               "drift_to_encoder": 0.0})
 PRESETS: dict[str, dict[str, Any]] = {"tiny": _TINY, "small": _SMALL, "paper": _PAPER}
 BUDGETS = dict(base.BUDGETS)
 
@@ -138,8 +142,9 @@ def resolve_config(config: Mapping[str, Any] | None = None, budget: str | None =
     if drift is None or not 0.0 <= drift <= 1.0:
         raise ValueError(f"drift_to_encoder must be a number in [0, 1], got {drift!r}")
     if drift and not (out["ham_separable"] and out["train_integrator"] == "euler"):
-        raise ValueError("drift_to_encoder needs ham_separable=true and "
-                         "train_integrator=euler (its drift is the analytic Euler one)")
+        raise ValueError(f"drift_to_encoder={drift} needs ham_separable=true and "
+                         "train_integrator=euler (its drift is the analytic Euler one); "
+                         "set drift_to_encoder=0 with another H or integrator")
     if out["prior_from_mean"] is None:
         raise ValueError("prior_from_mean must be true or false, got None")
     if out["slot_dim"] % 2:
