@@ -19,7 +19,7 @@ Presets (model size and batch):
   MLPs, 32 × 32 latents) with Table 7's batch 50 × 64 and train ratio 512.
 
 Budgets map to presets: ``smoke`` → tiny, ``cpu`` → small, ``paper`` → paper. The data
-keys (``batch_size``, ``batch_length``, ``train_ratio``) are what the agent asks of the
+keys (``batch_size``, ``seq_len``, ``train_ratio``) are what the agent asks of the
 evaluator's replay; the evaluator owns the loop.
 """
 from __future__ import annotations

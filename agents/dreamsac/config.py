@@ -16,7 +16,9 @@ Ablation switches (``--set``): ``tau``, ``lambda_s``, ``train_integrator`` /
 |ΔH| (the paper's), ``symmetry_only``, ``rnd``, ``icm``, ``p2e``, ``none``), ``t_anneal``
 (None: Table 6's value for the task scaled by pretrain_steps / 2·10⁶), ``vr_scale`` (γ),
 ``intr_source`` (``real``: r_int of Eq. 17 on real transitions, learned by a reward head —
-Algorithm 1; ``imagined``: |ΔH| along the imagined rollout).
+Algorithm 1; ``imagined``: |ΔH| along the imagined rollout), ``dyn_to_encoder`` /
+``drift_to_encoder`` (the shares of L_dyn's gradient that reach the encoder; the latter 1
+at ``small`` since version 11).
 """
 from __future__ import annotations
 
