@@ -161,6 +161,12 @@ def test_sigkill_mid_grid_then_rerun_finishes_every_job_exactly_once(tmp_path):
         proc.stderr.read().decode()[-2000:]
     done_before = {r["seed"]: r for r in rows_of(res) if r["status"] == "done"}
     assert 0 < len(done_before) < 3
+    # the killed job's row still reads `running`; its progress line says no process holds
+    # it, where it stopped and where the same command resumes it
+    shown = ood_eval("results", "--results", str(res), "--no-archive").stdout
+    line = next(x for x in shown.splitlines() if x.startswith("    progress:"))
+    assert "not running (stopped, or its process died)" in line, shown
+    assert "stage 1/" in line and "last checkpoint: stage 1 at " in line, shown
 
     p = ood_eval(*args, "--no-progress")
     assert p.returncode == 0, p.stderr

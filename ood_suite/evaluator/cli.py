@@ -302,7 +302,10 @@ def cmd_results(a: argparse.Namespace) -> int:
     if a.aggregate:
         _print(S.format_table(S.aggregate(rows), S.AGGREGATE_COLUMNS))
     else:
-        _print(S.format_table(rows) if rows else f"no results in {a.results}")
+        from ood_suite.evaluator.progress import job_progress
+        shown = [dict(r, progress=job_progress(r.get("job_dir"), r.get("host")))
+                 if r["status"] == "running" else r for r in rows]
+        _print(S.format_table(shown) if rows else f"no results in {a.results}")
     return 0
 
 

@@ -322,7 +322,8 @@ def _fmt(v: Any) -> str:
 
 
 def format_table(rows: list[Mapping[str, Any]], columns: Iterable[str] = TABLE_COLUMNS) -> str:
-    """A plain-text table (failed rows get their error's first line under them)."""
+    """A plain-text table (failed rows get their error's last line under them, rows with a
+    ``progress`` entry — the unfinished jobs of ``ood-eval results`` — that line)."""
     cols = list(columns)
     cells = [[_fmt(r.get(c)) for c in cols] for r in rows]
     widths = [max([len(c)] + [len(row[i]) for row in cells]) for i, c in enumerate(cols)]
@@ -332,6 +333,8 @@ def format_table(rows: list[Mapping[str, Any]], columns: Iterable[str] = TABLE_C
         out.append(line(row))
         if r.get("status") == "failed" and r.get("error"):
             out.append(f"    error: {str(r['error']).strip().splitlines()[-1][:200]}")
+        elif r.get("status") == "running" and r.get("progress"):
+            out.append(f"    progress: {r['progress']}")
     return "\n".join(out)
 
 
