@@ -53,6 +53,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", nargs="+", default=None, metavar="TASK",
                    help="Table 2: only these catalog tasks' OOD envs (a subset, flagged)")
     p.add_argument("--no-run", action="store_true", help="render only; run nothing")
+    p.add_argument("--plan", action="store_true",
+                   help="print the missing jobs as ood-eval commands (grouped where they "
+                        "share a pretraining, one seed each) with time estimates from the "
+                        "stored jobs; run and write nothing")
     p.add_argument("--render-only", nargs="+", default=[], metavar="TABLE",
                    help="these tables render from what is stored, running none of their "
                         "jobs (LEADERBOARD.md lists them)")
@@ -109,6 +113,21 @@ def run_table(name: str, ctx, *, run: bool, backend_factory=None, executor=None,
             mc = grid.run_measurements(meas, ctx.mstore, executor=executor)
             counts["measured"], counts["measurement_failed"] = mc["ran"], mc["failed"]
     return mod.render(ctx, resolved, meas), counts
+
+
+def plan_text(names, budget, seeds, overrides, tasks, store) -> str:
+    """``--plan``: the tables' missing evaluator jobs as commands (plan.py)."""
+    from leaderboard import grid, plan
+    from leaderboard.common import Context
+    ctx = Context(budget, list(seeds), store, overrides=overrides, tasks=tasks)
+    jobs, missing = {}, {}
+    for n in names:
+        resolved = grid.resolve_cells(module(n).cells(ctx), budget, ctx.seeds, overrides)
+        jobs.update((j.key, j) for j in grid.all_jobs(resolved))
+        missing.update((j.key, j) for j in grid.missing_jobs(resolved, store))
+    times = plan.phase_times(store.rows(budget=budget))
+    commands = plan.plan_commands(list(missing.values()), times)
+    return plan.format_plan(commands, len(jobs), len(missing), budget)
 
 
 def _rel(path: str, start_dir: str) -> str:
@@ -236,6 +255,8 @@ def _main(argv: Sequence[str] | None) -> int:
     commit = git_stamp([a.out_dir] + ([lb] if lb else []))   # before any output is written
     lock = FileLock(os.path.abspath(results) + ".lock")
     locked = lock.acquire(timeout=0)
+    if a.plan:
+        a.no_run = True
     if not a.no_run and not locked:
         store.close()
         raise UsageError(f"another ood-eval / leaderboard is writing {results}; wait for "
@@ -254,6 +275,14 @@ def _main(argv: Sequence[str] | None) -> int:
             print(f"leaderboard: {results} is being written by another process: the "
                   f"archive {a.archive}/ is not imported, cells it holds may read missing",
                   file=sys.stderr)
+    if a.plan:
+        try:
+            print(plan_text(names, a.budget, seeds, overrides, a.tasks, store))
+        finally:
+            if locked:
+                lock.release()
+            store.close()
+        return 0
     mstore = grid.MeasurementStore(store)
     ctx = Context(a.budget, list(seeds), store, mstore, results, runs_dir, a.out_dir,
                   a.reps or stats.DEFAULT_REPS, overrides, a.tasks)
