@@ -3,7 +3,8 @@
 The benchmark's question in one table: how well does an agent do where it was trained,
 and how much of that does it keep when one axis moves? Rows are a task's ``Train`` and
 the shifted envs (UnseenView, UnseenGravity, UnseenFriction share one pretraining per
-agent and seed; UnseenDist is paired with its own DistTrain). Columns:
+agent and seed), then the Dist axis: DistTrain and UnseenDist, which share their own
+pretraining, on DistTrain. Columns:
 
 - the random agent (``evaluate`` protocol: no learning) — the floor;
 - DreamerV3+RND and DreamSAC, each under both readings of the paper's protocol:
@@ -12,9 +13,9 @@ agent and seed; UnseenDist is paired with its own DistTrain). Columns:
 - the oracle (DreamerV3 trained from scratch on the target, §8.1) — one seed per target.
 
 Three views: the absolute score (DMC return, Fetch success rate), the *retention* —
-score on the env / score on the task's Train env, per training seed (how much of its
-Train score an agent keeps; 1 is no gap; for UnseenDist against the Train score of the
-same agent and protocol, trained on Train) — and across envs the IQM (rliable) of the
+score on the env / score on its training env (``catalog.train_id``: the task's Train,
+DistTrain for UnseenDist), per training seed, same agent and protocol (how much of its
+training-env score an agent keeps; 1 is no gap) — and across envs the IQM (rliable) of the
 normalised score (DMC return / 1000, Fetch success) and of the retention.
 """
 from __future__ import annotations
@@ -31,7 +32,8 @@ from leaderboard.grid import Cell
 NAME = "gap"
 TITLE = "The OOD gap — trained agents on Train and its shifts"
 DEFAULT_TASKS = ("WalkerWalk", "ReacherHard", "CheetahRun")
-VARIANTS = ("Train", "UnseenView", "UnseenGravity", "UnseenFriction", "UnseenDist")
+VARIANTS = ("Train", "UnseenView", "UnseenGravity", "UnseenFriction", "DistTrain",
+            "UnseenDist")
 #: (column, agent, protocol, seeds: "all" of the table's or "first" only)
 COLUMNS = (("Random", "random", "evaluate", "first"),
            ("DreamerV3+RND zero-shot", "dreamerv3-rnd", "zeroshot-a", "all"),
@@ -59,15 +61,15 @@ def cells(ctx: Context) -> list[Cell]:
 
 
 def _train_of(env: str) -> str:
-    """The task's Train env: the reference of every retention."""
+    """The env ``env``'s agents trained on (the task's Train; DistTrain for UnseenDist):
+    the reference of its retention. A training env is its own."""
     from ood_suite import catalog
-    task = catalog.entry(env).task
-    return next(e.env_id for e in catalog.ENTRIES if e.task == task and e.variant == "Train")
+    return catalog.train_id(env)
 
 
 def _retention(results, env: str, col: str) -> list[float | None]:
-    """Per training seed: score on ``env`` / score on the task's Train env (None if either is
-    missing or the Train score is not positive)."""
+    """Per training seed: score on ``env`` / score on its training env (None if either is
+    missing or the training-env score is not positive)."""
     here, train = results[(env, col)], results[(_train_of(env), col)]
     out = []
     for v, t in zip(here.values, train.values):
@@ -164,8 +166,9 @@ def render(ctx: Context, resolved, measurements_) -> R.TableOutput:
              protocol_ambiguity(with_paper=False), camera_note(resolved)]
     md = (R.header(TITLE, ctx.budget, ctx.seeds, notes, ctx.overrides, paper=False) + "\n"
           + "#### Score\n\n" + R.markdown_table(headers, absolute)
-          + "\n\n#### Retention: score on the shifted env / score on the task's Train env "
-            "(per training seed, same agent and protocol; 1 = no gap)\n\n" + R.markdown_table(headers, kept) + "\n\n")
+          + "\n\n#### Retention: score on the shifted env / score on its training env "
+            "(Train; DistTrain for UnseenDist — per training seed, same agent and "
+            "protocol; 1 = no gap)\n\n" + R.markdown_table(headers, kept) + "\n\n")
     inert = [e for e in ood if catalog.entry(e).inert]
     agg, figs, summary = _aggregates(ctx, results, [e for e in ood if e not in inert])
     if inert:

@@ -294,8 +294,9 @@ class Entry:
 
     @property
     def train_id(self) -> str:
-        """The env an agent trains on before facing this one (DistTrain for UnseenDist)."""
-        base = "DistTrain" if self.variant == "UnseenDist" else "Train"
+        """The env an agent trains on before facing this one: DistTrain for both envs of the
+        Dist axis (DistTrain is a training env, its own counterpart, as Train is), else Train."""
+        base = "DistTrain" if VARIANTS[self.variant].axis == "dist" else "Train"
         return Entry(self.task, base).env_id
 
     @property

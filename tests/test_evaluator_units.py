@@ -81,6 +81,10 @@ def test_protocol_stages_use_the_catalog_train_env():
     # the compound-shift split pairs with DistTrain; envs outside the catalog train on themselves
     dist = protocols.plan("zeroshot", "OOD/WalkerWalk-UnseenDist-v0", cfg)
     assert dist[0].env_id == "OOD/WalkerWalk-DistTrain-v0"
+    # ... and DistTrain, a training env, with itself: its zero-shot score is the in-
+    # distribution reference of UnseenDist's (the same pretraining and adaptation)
+    own = protocols.plan("zeroshot", "OOD/WalkerWalk-DistTrain-v0", cfg)
+    assert [s.as_dict() for s in own[:2]] == [s.as_dict() for s in dist[:2]]
     assert protocols.plan("fewshot", "Pendulum-v1", cfg)[0].env_id == "Pendulum-v1"
     assert protocols.canonical_protocol("fewshot") == "fewshot-b"
     with pytest.raises(ConfigError, match="unknown protocol"):

@@ -10,6 +10,7 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 pytest.importorskip("rliable")
 
+from ood_suite import catalog  # noqa: E402
 from ood_suite.evaluator.store import ResultsStore  # noqa: E402
 
 from leaderboard import gap, grid  # noqa: E402
@@ -43,7 +44,7 @@ def fixture_context(d, dreamsac_seeds=()):
                     or store.get(job.key) is not None:
                 continue                                   # left missing on purpose
             ret = train_score(agent, job.request.seed)
-            if not job.request.env_id.endswith("-Train-v0"):
+            if catalog.train_id(job.request.env_id) != job.request.env_id:  # a shift
                 ret *= KEEPS.get(agent, 0.5)
             store.mark_running(job.key, job.to_dict())
             store.mark_done(job.key, {"metrics": {"return_mean": ret, "episodes": 10},
@@ -81,8 +82,11 @@ def test_scores_retention_and_aggregates_from_known_values(ctx):
     view = next(x for x in retention.splitlines()
                 if x.startswith("| WalkerWalk-UnseenView / WalkerWalk-Train"))
     assert "0.50 [0.50, 0.50] (n=2)" in view and "0.75 (no CI, n=1)" in view
+    # UnseenDist against its own training env, DistTrain (a row of its own, no retention)
     dist = next(x for x in retention.splitlines() if x.startswith("| WalkerWalk-UnseenDist"))
-    assert "/ WalkerWalk-Train " in dist and "0.50 [0.50, 0.50] (n=2)" in dist
+    assert "/ WalkerWalk-DistTrain " in dist and "0.50 [0.50, 0.50] (n=2)" in dist
+    assert not any(x.startswith("| WalkerWalk-DistTrain") for x in retention.splitlines())
+    assert any(x.startswith("| WalkerWalk-DistTrain |") for x in score.splitlines())
     assert "— missing (2 of 2 seeds not run yet)" in row  # DreamSAC: never a 0
     assert " 0.0 " not in md
     agg = md.split("#### Across the shifted envs")[1]

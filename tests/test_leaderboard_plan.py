@@ -12,8 +12,8 @@ from ood_suite.evaluator.store import ResultsStore  # noqa: E402
 
 from leaderboard import grid, plan  # noqa: E402
 
-TRAIN, VIEW, DIST = ("OOD/WalkerWalk-Train-v0", "OOD/WalkerWalk-UnseenView-v0",
-                     "OOD/WalkerWalk-UnseenDist-v0")
+TRAIN, VIEW, DIST_TRAIN, DIST = ("OOD/WalkerWalk-Train-v0", "OOD/WalkerWalk-UnseenView-v0",
+                                 "OOD/WalkerWalk-DistTrain-v0", "OOD/WalkerWalk-UnseenDist-v0")
 
 
 def jobs(envs, seeds, protocol="zeroshot-a", overrides=()):
@@ -27,14 +27,14 @@ def done_row(agent, budget, phases):
 
 
 def test_jobs_sharing_their_first_stages_share_a_command_one_seed_each():
-    cmds = plan.plan_commands(jobs([TRAIN, VIEW, DIST], [0, 1]), {})
-    assert [c["jobs"] for c in cmds] == [2, 2, 1, 1]
+    cmds = plan.plan_commands(jobs([TRAIN, VIEW, DIST_TRAIN, DIST], [0, 1]), {})
+    assert [c["jobs"] for c in cmds] == [2, 2, 2, 2]
     argv = shlex.split(cmds[0]["command"])
     assert argv[:6] == ["ood-eval", "run", "--agent", "random", "--protocol", "zeroshot-a"]
     assert argv[argv.index("--env") + 1:argv.index("--budget")] == [TRAIN, VIEW]
     assert argv[argv.index("--seeds") + 1:] == ["0"]
-    # UnseenDist pretrains on DistTrain: a command of its own per seed
-    assert [shlex.split(c["command"])[7] for c in cmds[2:]] == [DIST, DIST]
+    # the Dist axis pretrains on DistTrain: a command of its own per seed
+    assert [shlex.split(c["command"])[7:9] for c in cmds[2:]] == [[DIST_TRAIN, DIST]] * 2
     assert all(c["seconds"] is None for c in cmds)          # nothing stored: no estimate
 
 
@@ -78,8 +78,8 @@ def test_the_cli_prints_the_plan_and_writes_nothing(tmp_path, capsys, monkeypatc
     out = capsys.readouterr().out
     assert rc == 0
     head, export, *lines = out.strip().splitlines()
-    # WalkerWalk's 5 envs x 6 columns, one seed: 30 jobs, none done
-    assert head.startswith("# budget smoke: 30 of 30 jobs missing, in ")
+    # WalkerWalk's 6 envs x 6 columns, one seed: 36 jobs, none done
+    assert head.startswith("# budget smoke: 36 of 36 jobs missing, in ")
     assert export == "# after each: ood-eval results --budget smoke --export"
     assert all(x.startswith("ood-eval run --agent ") and "no estimate" in x for x in lines)
     # the store and its lock only: no LEADERBOARD.md, no docs/

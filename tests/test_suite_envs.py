@@ -304,6 +304,9 @@ def test_cli_list_rows_are_the_catalog_facts(capsys):
     assert row["train_id"] == "OOD/WalkerWalk-Train-v0" and row["source"] == "paper"
     (row,) = _listed(capsys, "--task", "CheetahRun", "--variant", "UnseenDist")
     assert row["train_id"] == "OOD/CheetahRun-DistTrain-v0"
+    # DistTrain is a training env: its own counterpart, as Train is
+    (row,) = _listed(capsys, "--task", "CheetahRun", "--variant", "DistTrain")
+    assert row["train_id"] == "OOD/CheetahRun-DistTrain-v0"
 
 
 @pytest.mark.parametrize("args", [("--variant", "Nope"), ("--task", "Walker")])
