@@ -5,9 +5,9 @@ The plan is what to hand them: one command per group of missing jobs that share 
 first stages (a pretraining, an adaptation — the stage cache then computes those once),
 one seed per command, so commands run on different machines in any order; and for each an
 estimate from the done jobs' own stored phase times (the median uncached wall time of the
-agent's phase at this budget; "no estimate" where none is stored). Finished jobs go into
-the committed results with ``ood-eval results --budget B --export``, and the next plan no
-longer lists them. Nothing is run or written.
+agent's phase at this budget; "no estimate" where none is stored). Each command carries
+``--export``, so its jobs go into the committed results as each is done, and the next plan
+no longer lists them. Nothing is run or written.
 """
 from __future__ import annotations
 
@@ -72,7 +72,7 @@ def plan_commands(jobs: Sequence, times: Mapping[tuple[str, str, str], float]
                 seconds = None if t is None or seconds is None else seconds + t
         argv = ["run", "--agent", agent, "--protocol", protocol,
                 "--env", *[j.request.env_id for j in members], "--budget", budget,
-                "--seeds", str(seed)]
+                "--seeds", str(seed), "--export"]
         if overrides:
             argv += ["--set", *[_set_arg(k, v) for k, v in overrides]]
         out.append({"command": "ood-eval " + shlex.join(argv), "jobs": len(members),
@@ -93,7 +93,8 @@ def format_plan(commands: Sequence[Mapping[str, Any]], n_jobs: int, n_missing: i
         head += (f"; ~{_hours(sum(known))} one after the other at the stored phase times"
                  + (f" ({len(commands) - len(known)} command(s) without an estimate)"
                     if len(known) < len(commands) else ""))
-    lines = [head, "# after each: ood-eval results --budget " + budget + " --export"]
+    lines = [head, "# --export: each job goes into the archive (results/) as soon as it is "
+                   "done; commit results/"]
     for c in commands:
         est = "no estimate" if c["seconds"] is None else "~" + _hours(c["seconds"])
         lines.append(f"{c['command']}    # {c['jobs']} job(s), {est}")

@@ -133,6 +133,50 @@ def test_cli_run_skips_archived_jobs_and_results_shows_the_archive(tmp_path):
     assert p.returncode == 1 and "conflicting results for one job key" in p.stderr
 
 
+def test_run_export_archives_each_job_as_it_is_done(tmp_path):
+    grid = ["--agent", "random", "--env", ENV_A, "--budget", "smoke", "--seeds", "0", "1",
+            "--no-tensorboard", "--no-progress", *tiny_cli()]
+    p = ood_eval(*grid, "--results", "runs/r.sqlite", "--archive", "results", "--export",
+                 cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert p.stderr.count("added to the archive (results/smoke/random.jsonl)") == 2, p.stderr
+    rows = [json.loads(x) for x in open(tmp_path / "results" / "smoke" / "random.jsonl")]
+    assert sorted(r["seed"] for r in rows) == [0, 1]
+    assert all(r["command"].startswith("ood-eval run --agent random") for r in rows)
+    # the rows `results --export` would add: none left
+    p = ood_eval("results", "--results", "runs/r.sqlite", "--archive", "results",
+                 "--export", cwd=tmp_path)
+    assert p.returncode == 0 and "0 job(s) added, 2 already there" in p.stderr, p.stderr
+    p = ood_eval(*grid, "--results", "runs/r.sqlite", "--no-archive", "--export",
+                 cwd=tmp_path)
+    assert p.returncode == 2 and "without --no-archive" in p.stderr
+
+
+def test_the_done_hook_runs_as_each_job_finishes_and_its_failure_stops_nothing(tmp_path):
+    from ood_suite.evaluator import backends, driver
+    jobs = [resolve(JobRequest("random", ENV_A, "zeroshot-a", "smoke", s, tiny()))
+            for s in (0, 1)]
+    store = ResultsStore(str(tmp_path / "r.sqlite"))
+    seen = []
+
+    def hook(job):
+        seen.append((job.request.seed, store.get(job.key)["status"], len(store.rows())))
+        if job.request.seed == 0:
+            raise A.ArchiveError("the archive's disk is full")
+        return None
+
+    runs = str(tmp_path / "runs")
+    out = driver.run_grid(jobs, store, backends.InlineBackend(
+        {"runs_dir": runs, "tensorboard": False}), runs_dir=runs, on_done=hook)
+    statuses = [r["status"] for r in store.rows()]
+    store.close()
+    # seed 0's hook ran before seed 1 was started; seed 1 ran all the same
+    assert seen == [(0, "done", 1), (1, "done", 2)]
+    assert len(out["done"]) == 2 and statuses == ["done", "done"]
+    assert [(j.request.seed, e) for j, e in out["on_done_errors"]] == [
+        (0, "the archive's disk is full")]
+
+
 def test_archived_rows_are_portable_strict_json(tmp_path):
     db = store_with(tmp_path / "a.sqlite", {(ENV_A, 0): 1.0},
                     command="ood-eval run --agent random --results /home/me/r.sqlite "

@@ -32,7 +32,10 @@ def test_jobs_sharing_their_first_stages_share_a_command_one_seed_each():
     argv = shlex.split(cmds[0]["command"])
     assert argv[:6] == ["ood-eval", "run", "--agent", "random", "--protocol", "zeroshot-a"]
     assert argv[argv.index("--env") + 1:argv.index("--budget")] == [TRAIN, VIEW]
-    assert argv[argv.index("--seeds") + 1:] == ["0"]
+    assert argv[argv.index("--seeds") + 1:] == ["0", "--export"]
+    from ood_suite.evaluator.cli import _parser           # what ood-eval itself reads
+    a = _parser().parse_args(argv[1:])
+    assert a.export and a.env == [TRAIN, VIEW] and a.seeds == [0]
     # the Dist axis pretrains on DistTrain: a command of its own per seed
     assert [shlex.split(c["command"])[7:9] for c in cmds[2:]] == [[DIST_TRAIN, DIST]] * 2
     assert all(c["seconds"] is None for c in cmds)          # nothing stored: no estimate
@@ -80,7 +83,7 @@ def test_the_cli_prints_the_plan_and_writes_nothing(tmp_path, capsys, monkeypatc
     head, export, *lines = out.strip().splitlines()
     # WalkerWalk's 6 envs x 6 columns, one seed: 36 jobs, none done
     assert head.startswith("# budget smoke: 36 of 36 jobs missing, in ")
-    assert export == "# after each: ood-eval results --budget smoke --export"
+    assert export.startswith("# --export: each job goes into the archive")
     assert all(x.startswith("ood-eval run --agent ") and "no estimate" in x for x in lines)
     # the store and its lock only: no LEADERBOARD.md, no docs/
     assert sorted(os.listdir(tmp_path)) == ["r.sqlite", "r.sqlite.lock"]

@@ -22,7 +22,8 @@ from ood_suite.evaluator.store import DEFAULT_RESULTS
 EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
 EXIT_CODES = (
     (0, "every job done (now or before)"),
-    (EXIT_FAILED, "some job failed (the others ran); results --export: an archive conflict"),
+    (EXIT_FAILED, "some job failed (the others ran); --export: a done job not archived (a "
+                  "conflict, an absolute path)"),
     (EXIT_USAGE, "bad input: unknown agent, env, budget, protocol, setting or flag; an "
                  "unusable results file; another ood-eval writing it"),
     (EXIT_INTERRUPTED, "stopped (Ctrl-C, SIGTERM): running jobs checkpointed; the same "
@@ -91,6 +92,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--runs-dir", default=None,
                    help="checkpoints, logs and TensorBoard (default: beside --results)")
     _archive_args(r, "jobs done in it are imported into --results first and skipped")
+    r.add_argument("--export", action="store_true",
+                   help="add each job to the archive as soon as it is done (as `results "
+                        "--export` would), so a finished result outlives this machine's "
+                        "store; commit the archive's files")
     r.add_argument("--no-resume", action="store_true",
                    help="start unfinished jobs over: their checkpoints are deleted (done "
                         "jobs are still skipped; learning phases are still taken from the "
@@ -371,6 +376,8 @@ def cmd_run(a: argparse.Namespace) -> int:
     from ood_suite.evaluator import backends, driver, store as S
     from ood_suite.evaluator.checkpoint import FileLock
     jobs = build_grid(a)
+    if a.export and a.no_archive:
+        raise UsageError("--export adds done jobs to the archive: give it without --no-archive")
     # absolute: Ray tasks may run in another working directory
     runs_dir = os.path.abspath(a.runs_dir or os.path.dirname(os.path.abspath(a.results)))
     db = S.ResultsStore(a.results, command=a.command_line)
@@ -392,7 +399,8 @@ def cmd_run(a: argparse.Namespace) -> int:
             raise UsageError(str(e)) from None
         progress = (not a.no_progress) and sys.stderr.isatty()
         out = driver.run_grid(jobs, db, backend, force=a.force, progress=progress,
-                              runs_dir=runs_dir, retries=a.retries)
+                              runs_dir=runs_dir, retries=a.retries,
+                              on_done=_exporter(db, a.archive) if a.export else None)
         rows = [db.get(j.key) for j in jobs]
         db_rows = {j.key_str: r for j, r in zip(jobs, rows)}
         _print(S.format_table([r for r in rows if r is not None]))
@@ -409,7 +417,25 @@ def cmd_run(a: argparse.Namespace) -> int:
              f"point, {n_fail - n_stopped} failed otherwise, {len(out['not_started'])} not "
              f"started; give the same command again to resume")
         return EXIT_INTERRUPTED
-    return EXIT_FAILED if n_fail else 0
+    if out["on_done_errors"]:
+        _err(f"{len(out['on_done_errors'])} done job(s) not added to the archive "
+             f"{a.archive}/ (above); they are in {a.results}: `ood-eval results --results "
+             f"{a.results} --export` once the cause is fixed")
+    return EXIT_FAILED if n_fail or out["on_done_errors"] else 0
+
+
+def _exporter(db, directory: str):
+    """``run --export``'s per-job hook: the job's done row into the archive at once."""
+    from ood_suite.evaluator import archive as A
+
+    def export(job) -> str:
+        rep = A.export([db.get(job.key)], directory)
+        if rep.conflicts:
+            raise A.ArchiveError("; ".join(A.conflict_lines(rep.conflicts)))
+        what = "added to" if rep.added else "already in"
+        return f"ood-eval: {job.request.agent} {job.request.env_id} seed " \
+               f"{job.request.seed}: {what} the archive ({', '.join(rep.files)})"
+    return export
 
 
 COMMANDS = {"run": cmd_run, "agents": cmd_agents, "results": cmd_results,

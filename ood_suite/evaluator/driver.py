@@ -13,7 +13,7 @@ import os
 import signal
 import sys
 import time
-from typing import TYPE_CHECKING, Iterable
+from typing import TYPE_CHECKING, Callable, Iterable
 
 from ood_suite.evaluator.protocols import Job
 from ood_suite.evaluator.runner import job_dir
@@ -95,8 +95,8 @@ class ProgressBar:
 
 
 def run_grid(jobs: Iterable[Job], store, backend: "Backend", *, force: bool = False,
-             progress: bool = False, runs_dir: str = "runs", retries: int = 1
-             ) -> dict[str, list[Job]]:
+             progress: bool = False, runs_dir: str = "runs", retries: int = 1,
+             on_done: Callable[[Job], str | None] | None = None) -> dict[str, list[Job]]:
     """Run every job of the grid not yet done; returns {"done", "skipped", "failed"} (and
     ``stop_reason``, ``not_started``: after SIGTERM no job starts, the running ones
     checkpoint and stop — they are stored as failed, and a rerun resumes them).
@@ -106,8 +106,14 @@ def run_grid(jobs: Iterable[Job], store, backend: "Backend", *, force: bool = Fa
     so its result is the one of an uninterrupted run. A Python exception is not retried:
     it would only repeat. On Ray the same holds: tasks have ``max_retries=0`` and a dead
     worker or node (``WorkerCrashedError``, ``NodeDiedError``, Ray's OOM killer) is
-    reported as ``WORKER_DIED`` (see :func:`.backends.ray_task_error`) and retried here."""
-    return _GridRun(store, backend, runs_dir, retries).run(list(jobs), force, progress)
+    reported as ``WORKER_DIED`` (see :func:`.backends.ray_task_error`) and retried here.
+
+    ``on_done(job)`` is called as soon as a job's done row is stored (``ood-eval run
+    --export``: into the archive); a line it returns is shown, and an exception it raises
+    is shown and kept in ``out["on_done_errors"]`` — the result stays in the store and the
+    grid goes on."""
+    return _GridRun(store, backend, runs_dir, retries, on_done).run(list(jobs), force,
+                                                                    progress)
 
 
 class _GridRun:
@@ -115,10 +121,12 @@ class _GridRun:
     loop — submit while the backend has room, handle each event (progress, a result, a
     worker that died, a failure) — until the grid is through or a stop was asked for."""
 
-    def __init__(self, store, backend: "Backend", runs_dir: str, retries: int):
+    def __init__(self, store, backend: "Backend", runs_dir: str, retries: int,
+                 on_done: Callable[[Job], str | None] | None = None):
         self.store, self.backend = store, backend
-        self.runs_dir, self.retries = runs_dir, retries
-        self.out: dict[str, list[Job]] = {"done": [], "skipped": [], "failed": []}
+        self.runs_dir, self.retries, self.on_done = runs_dir, retries, on_done
+        self.out: dict[str, list] = {"done": [], "skipped": [], "failed": [],
+                                     "on_done_errors": []}
         self.pending: collections.deque[Job] = collections.deque()
         self.running: dict[str, Job] = {}
         self.retried: collections.Counter = collections.Counter()
@@ -191,6 +199,14 @@ class _GridRun:
         self.store.mark_done(job.key, metrics)
         self.out["done"].append(job)
         self.bar.finish(key, self.totals[key], failed=False)
+        if self.on_done is not None:
+            try:
+                said = self.on_done(job)
+            except Exception as e:  # noqa: BLE001 — the result is stored; tell, go on
+                said = f"ood-eval: {_describe(job)}: done, but {type(e).__name__}: {e}"
+                self.out["on_done_errors"].append((job, str(e)))
+            if said:
+                self.bar.write(said)
 
     def _may_retry(self, key: str, error) -> bool:
         return (str(error).startswith(WORKER_DIED) and self.retried[key] < self.retries
