@@ -24,6 +24,23 @@ def test_target_env_kwargs_reach_the_target_env_only():
     assert on_target["size"] == 32 and on_target["gravity_scale"] == 1.25
 
 
+def test_a_phase_run_with_the_target_kwargs_is_not_another_targets_cached_phase():
+    from ood_suite.evaluator.runner import JobRunner
+    shift = {"gravity_scale": 1.25}
+
+    def keys(env, **more):
+        r = JobRunner(_job(env=env, protocol="zeroshot-a", **more), RunOptions(runs_dir="x"))
+        return [r._cache_key(k) for k in range(2)]
+    # Train as the target trains on itself: its pretraining ran shifted, the other's not
+    own, other = keys(ENV_A, target_env_kwargs=shift), keys(ENV_B, target_env_kwargs=shift)
+    assert own[0] != other[0] and own[1] != other[1]
+    # unshifted, both targets share the two phases
+    assert keys(ENV_A) == keys(ENV_B)
+    # and so do two shifted targets whose shift does not reach their Train env's phases
+    assert keys(ENV_B, target_env_kwargs=shift) == keys(
+        "OOD/CheetahRun-UnseenGravity-v0", target_env_kwargs=shift)
+
+
 def test_target_env_kwargs_leave_other_jobs_keys_unchanged():
     # the key is absent unless set: a job without it hashes as before the key existed
     assert "target_env_kwargs" not in _job().config

@@ -40,6 +40,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from ood_suite import catalog
 from ood_suite.evaluator import registry
 from ood_suite.evaluator.agent import EVALUATE
 from ood_suite.evaluator.checkpoint import (Checkpoints, FileLock, verify,
@@ -226,9 +227,20 @@ class JobRunner:
 
     # stage cache
     def _cache_key(self, k: int) -> str:
+        stages = [s.as_dict() for s in self.job.stages[:k + 1]]
+        shift = self.cfg.get("target_env_kwargs")
+        if shift:
+            # they reach every stage on the target env — a pretraining too, where the
+            # target is its own Train env — so such a stage is not the same phase as one on
+            # that env of a job with another target (keyed only where given: other keys,
+            # and the caches they name, stay as they were)
+            target = catalog.bare_id(self.job.request.env_id)
+            for d in stages:
+                if catalog.bare_id(d["env"]) == target:
+                    d["target_env_kwargs"] = shift
         return digest({"agent": self.job.agent_target, "code": self.job.code_version,
                        "seed": self.seed, "config": hashed_config(self.cfg),
-                       "stages": [s.as_dict() for s in self.job.stages[:k + 1]]}, 24)
+                       "stages": stages}, 24)
 
     # the whole job
     def run(self) -> dict[str, Any]:
