@@ -126,7 +126,7 @@ def _aggregates(ctx: Context, results, ood: list[str]) -> tuple[list[str], list[
     summary["iqm"] = {c: e.as_dict() for c, e in score.items()}
     summary["iqm_retention"] = {c: e.as_dict() for c, e in retention.items()}
     rows = [[c, R.fmt_est(score[c], 3),
-             R.fmt_est(retention.get(c), 2, missing_reason="a Train score is missing or 0"),
+             R.fmt_est(retention.get(c), 2, missing_reason="a training-env score is missing or 0"),
              f"{mats[c].shape[0]} × {len(used)}"] for c in score]
     lines += ["", R.markdown_table(["agent", "IQM normalised score [95 % CI]",
                                     "IQM retention [95 % CI]", "runs × envs"], rows)]

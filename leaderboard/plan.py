@@ -17,6 +17,7 @@ import statistics
 from collections import defaultdict
 from typing import Any, Iterable, Mapping, Sequence
 
+from ood_suite.evaluator.archive import DEFAULT_DIR
 from ood_suite.evaluator.protocols import parse_value
 
 __all__ = ["phase_times", "plan_commands", "format_plan"]
@@ -93,8 +94,8 @@ def format_plan(commands: Sequence[Mapping[str, Any]], n_jobs: int, n_missing: i
         head += (f"; ~{_hours(sum(known))} one after the other at the stored phase times"
                  + (f" ({len(commands) - len(known)} command(s) without an estimate)"
                     if len(known) < len(commands) else ""))
-    lines = [head, "# --export: each job goes into the archive (results/) as soon as it is "
-                   "done; commit results/"]
+    lines = [head, f"# --export: each job goes into the archive ({DEFAULT_DIR}/) as soon as "
+                   f"it is done; commit {DEFAULT_DIR}/"]
     for c in commands:
         est = "no estimate" if c["seconds"] is None else "~" + _hours(c["seconds"])
         lines.append(f"{c['command']}    # {c['jobs']} job(s), {est}")

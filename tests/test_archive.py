@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -134,12 +135,17 @@ def test_cli_run_skips_archived_jobs_and_results_shows_the_archive(tmp_path):
 
 
 def test_run_export_archives_each_job_as_it_is_done(tmp_path):
-    grid = ["--agent", "random", "--env", ENV_A, "--budget", "smoke", "--seeds", "0", "1",
-            "--no-tensorboard", "--no-progress", *tiny_cli()]
-    p = ood_eval(*grid, "--results", "runs/r.sqlite", "--archive", "results", "--export",
-                 cwd=tmp_path)
+    grid = ["--agent", "random", "--env", ENV_A, "--budget", "smoke", "--no-tensorboard",
+            "--no-progress", *tiny_cli()]
+    where = ["--results", "runs/r.sqlite", "--archive", "results"]
+    # seed 0 done without --export: in the store only
+    assert ood_eval(*grid, "--seeds", "0", *where, cwd=tmp_path).returncode == 0
+    assert not (tmp_path / "results").exists()
+    # with --export: seed 0 goes in at the start, seed 1 the moment it is done
+    p = ood_eval(*grid, "--seeds", "0", "1", *where, "--export", cwd=tmp_path)
     assert p.returncode == 0, p.stderr
-    assert p.stderr.count("added to the archive (results/smoke/random.jsonl)") == 2, p.stderr
+    assert "1 job(s) done before added (results/smoke/random.jsonl)" in p.stderr, p.stderr
+    assert p.stderr.count("added to the archive (results/smoke/random.jsonl)") == 1, p.stderr
     rows = [json.loads(x) for x in open(tmp_path / "results" / "smoke" / "random.jsonl")]
     assert sorted(r["seed"] for r in rows) == [0, 1]
     assert all(r["command"].startswith("ood-eval run --agent random") for r in rows)
@@ -150,6 +156,14 @@ def test_run_export_archives_each_job_as_it_is_done(tmp_path):
     p = ood_eval(*grid, "--results", "runs/r.sqlite", "--no-archive", "--export",
                  cwd=tmp_path)
     assert p.returncode == 2 and "without --no-archive" in p.stderr
+    # a setting the archive would refuse is refused before anything runs
+    weights = Path(__file__).resolve().parents[1] / "agents" / "weights" / \
+        "walkerwalk-oracle-cpu-s0.pt"
+    p = ood_eval("--agent", "pretrained", "--protocol", "evaluate", "--env", ENV_A,
+                 "--seeds", "5", *where, "--export", "--set", f"weights={weights}",
+                 cwd=tmp_path)
+    assert p.returncode == 2 and "absolute path" in p.stderr, p.stderr
+    assert "pretrained" in p.stderr and "seed 5" in p.stderr and p.stdout == ""
 
 
 def test_the_done_hook_runs_as_each_job_finishes_and_its_failure_stops_nothing(tmp_path):

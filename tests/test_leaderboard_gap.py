@@ -152,3 +152,13 @@ def test_inert_shifts_are_shown_but_not_aggregated(ctx):
                                          "OOD/ReacherHard-UnseenFriction-v0"]
     assert "| ReacherHard-UnseenGravity (inert) |" in out.markdown
     assert "Inert shifts, in the tables but not in the aggregates" in out.markdown
+
+
+def test_unseen_dist_keeps_its_score_against_dist_train_not_train():
+    cell = types.SimpleNamespace
+    env = {v: f"OOD/WalkerWalk-{v}-v0" for v in ("Train", "DistTrain", "UnseenDist")}
+    results = {(env["Train"], "c"): cell(values=[400.0, None]),
+               (env["DistTrain"], "c"): cell(values=[100.0, 0.0]),
+               (env["UnseenDist"], "c"): cell(values=[50.0, 20.0])}
+    # the same model's in-distribution score is the reference; a zero one gives none
+    assert gap._retention(results, env["UnseenDist"], "c") == [0.5, None]

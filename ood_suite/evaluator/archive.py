@@ -7,7 +7,8 @@ library versions that ran it and the command that made it (without the options t
 name this machine's files) — so results made on other
 machines and days combine with the local ones:
 
-- ``ood-eval results --export`` adds a store's done jobs to the archive;
+- ``ood-eval results --export`` adds a store's done jobs to the archive, ``ood-eval run
+  --export`` each job as soon as it is done;
 - ``ood-eval run`` and ``python -m leaderboard`` first import the archive into their
   store, so a job done anywhere is skipped (the key decides), and ``ood-eval results``
   shows the archive beside the store.
@@ -120,6 +121,18 @@ def _absolute_paths(obj: Any, where: str = "") -> list[str]:
     if isinstance(obj, (list, tuple)):
         return [p for i, v in enumerate(obj) for p in _absolute_paths(v, f"{where}[{i}]")]
     return []
+
+
+def check_portable(job: Mapping[str, Any], config: Any, command: str | None,
+                   metrics: Any = None) -> None:
+    """ArchiveError if what the archive would keep of ``job`` (an agent, env, seed) names
+    a file of this machine: the archive is read on other machines."""
+    words = [w.split("=", 1)[-1] for w in shlex.split(portable_command(command) or "")]
+    bad = _absolute_paths({"config": config, "metrics": metrics, "command": words})
+    if bad:
+        raise ArchiveError(f"{job['agent']} {job['env']} seed {job['seed']}: refusing "
+                           f"to archive this machine's absolute path(s) "
+                           f"{', '.join(bad[:3])} — rerun with relative paths")
 
 
 def archived(row: Mapping[str, Any], command: str | None = None) -> dict[str, Any]:
@@ -240,13 +253,7 @@ def export(rows: Iterable[Mapping[str, Any]], directory: str = DEFAULT_DIR,
     from ood_suite.evaluator.checkpoint import FileLock
     done = [archived(r, command) for r in rows if r.get("status") == "done"]
     for row in done:
-        words = [w.split("=", 1)[-1] for w in shlex.split(row["command"] or "")]
-        bad = _absolute_paths({"config": row["config"], "metrics": row["metrics"],
-                               "command": words})
-        if bad:
-            raise ArchiveError(f"{row['agent']} {row['env']} seed {row['seed']}: refusing "
-                               f"to archive this machine's absolute path(s) "
-                               f"{', '.join(bad[:3])} — rerun with relative paths")
+        check_portable(row, row["config"], row["command"], row["metrics"])
     lock = FileLock(os.path.join(directory, ".lock"))
     lock.acquire()
     try:

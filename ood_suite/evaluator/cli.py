@@ -5,6 +5,7 @@
     ood-eval agents                      # installed agents
     ood-eval results --csv out.csv       # the stored results as a table, and exports
     ood-eval results --export            # add the done jobs to the committed results/
+    ood-eval run ... --export            # add each job to results/ as soon as it is done
     ood-eval budgets | protocols | suites
 
 Exit codes: ``EXIT_CODES`` below (``ood-eval --help`` lists them).
@@ -22,8 +23,8 @@ from ood_suite.evaluator.store import DEFAULT_RESULTS
 EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
 EXIT_CODES = (
     (0, "every job done (now or before)"),
-    (EXIT_FAILED, "some job failed (the others ran); --export: a done job not archived (a "
-                  "conflict, an absolute path)"),
+    (EXIT_FAILED, "some job failed (the others ran); an archive conflict (results --export; "
+                  "run --export: a done job not archived)"),
     (EXIT_USAGE, "bad input: unknown agent, env, budget, protocol, setting or flag; an "
                  "unusable results file; another ood-eval writing it"),
     (EXIT_INTERRUPTED, "stopped (Ctrl-C, SIGTERM): running jobs checkpointed; the same "
@@ -375,9 +376,17 @@ def build_grid(a: argparse.Namespace) -> list:
 def cmd_run(a: argparse.Namespace) -> int:
     from ood_suite.evaluator import backends, driver, store as S
     from ood_suite.evaluator.checkpoint import FileLock
-    jobs = build_grid(a)
     if a.export and a.no_archive:
         raise UsageError("--export adds done jobs to the archive: give it without --no-archive")
+    jobs = build_grid(a)
+    if a.export:    # refused now, not after hours of computing a result it cannot keep
+        from ood_suite.evaluator import archive as A
+        for j in jobs:
+            try:
+                A.check_portable({"agent": j.request.agent, "env": j.request.env_id,
+                                  "seed": j.request.seed}, j.config, a.command_line)
+            except A.ArchiveError as e:
+                raise UsageError(f"--export: {e}") from None
     # absolute: Ray tasks may run in another working directory
     runs_dir = os.path.abspath(a.runs_dir or os.path.dirname(os.path.abspath(a.results)))
     db = S.ResultsStore(a.results, command=a.command_line)
@@ -397,6 +406,8 @@ def cmd_run(a: argparse.Namespace) -> int:
             backend = backends.make_backend(a.backend, a.workers, a.ray_address, opts, **gpus)
         except backends.BackendError as e:
             raise UsageError(str(e)) from None
+        if a.export:    # the grid's jobs done before (here, without --export) go in too
+            _export_done(db, jobs, a.archive)
         progress = (not a.no_progress) and sys.stderr.isatty()
         out = driver.run_grid(jobs, db, backend, force=a.force, progress=progress,
                               runs_dir=runs_dir, retries=a.retries,
@@ -410,6 +421,10 @@ def cmd_run(a: argparse.Namespace) -> int:
     n_done, n_skip, n_fail = len(out["done"]), len(out["skipped"]), len(out["failed"])
     print(f"ood-eval: {n_done} done, {n_skip} already done (skipped), {n_fail} failed; "
           f"results in {a.results}", file=sys.stderr)
+    if out["on_done_errors"]:
+        _err(f"{len(out['on_done_errors'])} done job(s) not added to the archive "
+             f"{a.archive}/ (above); they are in {a.results}: once the cause is fixed, "
+             f"the same command with --export adds them (it runs nothing more for them)")
     if out.get("stop_reason"):
         rows = [db_rows.get(j.key_str) for j in out["failed"]]
         n_stopped = sum(1 for r in rows if r and "Interrupted: stopped by" in (r.get("error") or ""))
@@ -417,11 +432,19 @@ def cmd_run(a: argparse.Namespace) -> int:
              f"point, {n_fail - n_stopped} failed otherwise, {len(out['not_started'])} not "
              f"started; give the same command again to resume")
         return EXIT_INTERRUPTED
-    if out["on_done_errors"]:
-        _err(f"{len(out['on_done_errors'])} done job(s) not added to the archive "
-             f"{a.archive}/ (above); they are in {a.results}: `ood-eval results --results "
-             f"{a.results} --export` once the cause is fixed")
     return EXIT_FAILED if n_fail or out["on_done_errors"] else 0
+
+
+def _export_done(db, jobs, directory: str) -> None:
+    """The grid's jobs the store already holds as done, into the archive (idempotent)."""
+    from ood_suite.evaluator import archive as A
+    rows = [r for r in (db.get(j.key) for j in jobs) if r and r["status"] == "done"]
+    if not rows:
+        return
+    rep = A.export(rows, directory)
+    if rep.added:   # (a conflict here was reported by the import, a moment ago)
+        print(f"ood-eval: archive {directory}: {rep.added} job(s) done before added "
+              f"({', '.join(rep.files)})", file=sys.stderr)
 
 
 def _exporter(db, directory: str):

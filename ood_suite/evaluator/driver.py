@@ -96,7 +96,7 @@ class ProgressBar:
 
 def run_grid(jobs: Iterable[Job], store, backend: "Backend", *, force: bool = False,
              progress: bool = False, runs_dir: str = "runs", retries: int = 1,
-             on_done: Callable[[Job], str | None] | None = None) -> dict[str, list[Job]]:
+             on_done: Callable[[Job], str | None] | None = None) -> dict[str, list]:
     """Run every job of the grid not yet done; returns {"done", "skipped", "failed"} (and
     ``stop_reason``, ``not_started``: after SIGTERM no job starts, the running ones
     checkpoint and stop — they are stored as failed, and a rerun resumes them).

@@ -17,8 +17,8 @@ evaluate        evaluate(target)                                             non
 ``evaluate`` runs no learning stage: it scores an agent as it comes (a pretrained policy,
 ``--agent pretrained``; the random floor).
 
-"Train" is the target's training counterpart in the catalog (``DistTrain`` for
-``UnseenDist``); an env outside the catalog is its own Train env. Aliases: ``zeroshot``
+"Train" is the target's training counterpart in the catalog (``DistTrain`` for both envs
+of the Dist axis); an env outside the catalog is its own Train env. Aliases: ``zeroshot``
 = ``zeroshot-a`` (adaptation on Train is in-distribution: mode A), ``fewshot`` =
 ``fewshot-b`` (adaptation on the shifted env: mode B), ``scratch`` = ``oracle``.
 """
