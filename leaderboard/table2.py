@@ -1,6 +1,7 @@
 """Table 2 (main paper): every OOD env of the catalog x {DreamerV3+RND, DreamSAC, oracle}.
 
-Rows come from the catalog (every variant but ``Train`` / ``DistTrain``). DreamerV3+RND and
+Rows come from the catalog (every env but the training ones, ``Train`` and ``DistTrain``:
+``catalog.train_id``). DreamerV3+RND and
 DreamSAC each have two columns, one per reading of the seed's ambiguous protocol: zero-shot
 (``zeroshot-a``; §8.1: "strict OOD protocols ... never seen the target configuration") and
 Opt B (``fewshot-b``; Algorithm 1 lines 19–21); the oracle is DreamerV3 trained from
@@ -41,7 +42,7 @@ def ood_envs(tasks: list[str] | None = None) -> list[str]:
     from ood_suite import catalog
     order = {t: i for i, t in enumerate(catalog.TASKS)}
     return [e.env_id for e in sorted(catalog.ENTRIES, key=lambda e: order[e.task])
-            if e.variant not in ("Train", "DistTrain") and (not tasks or e.task in tasks)]
+            if e.train_id != e.env_id and (not tasks or e.task in tasks)]
 
 
 def cells(ctx: Context) -> list[Cell]:

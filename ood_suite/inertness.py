@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     from ood_suite import catalog
     rows = {}
     for e in catalog.ENTRIES:
-        if e.variant in ("Train", "DistTrain"):
+        if e.train_id == e.env_id:      # a training env: nothing to compare it with
             continue
         eff = measure(e.env_id, tuple(range(args.seeds)))
         inert = is_inert(eff)
