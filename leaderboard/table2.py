@@ -1,11 +1,11 @@
 """Table 2 (main paper): every OOD env of the catalog x {DreamerV3+RND, DreamSAC, oracle}.
 
-Rows come from the catalog (every env but the training ones, ``Train`` and ``DistTrain``:
-``catalog.train_id``). DreamerV3+RND and
-DreamSAC each have two columns, one per reading of the seed's ambiguous protocol: zero-shot
-(``zeroshot-a``; §8.1: "strict OOD protocols ... never seen the target configuration") and
-Opt B (``fewshot-b``; Algorithm 1 lines 19–21); the oracle is DreamerV3 trained from
-scratch on the target (§8.1). The main paper's Table 2 is not available; the supplementary
+Rows come from the catalog: every env but the training ones (``Train``, ``DistTrain``:
+their ``catalog.train_id`` is themselves). DreamerV3+RND and DreamSAC each have two
+columns, one per reading of the seed's ambiguous protocol: zero-shot (``zeroshot-a``;
+§8.1: "strict OOD protocols ... never seen the target configuration") and Opt B
+(``fewshot-b``; Algorithm 1 lines 19–21); the oracle is DreamerV3 trained from scratch on
+the target (§8.1). The main paper's Table 2 is not available; the supplementary
 quotes two of its numbers (§8.1: oracle ≈ 954 and DreamSAC ≈ 321 on Reacher Unseen View).
 
 Across tasks (same grid): IQM with stratified-bootstrap CIs, performance profiles and
