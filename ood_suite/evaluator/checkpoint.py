@@ -13,6 +13,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import re
 import shutil
 import time
 from typing import Any, Callable
@@ -102,6 +103,9 @@ def verify(path: str, external_root: str | None = None) -> dict[str, Any]:
     return manifest
 
 
+_NAME = re.compile(r"ckpt-(\d+)-(\d+)-([01])")
+
+
 class Checkpoints:
     """The checkpoints of one job under ``root``; keeps the newest ``keep``."""
 
@@ -116,6 +120,12 @@ class Checkpoints:
     @staticmethod
     def name(stage: int, env_steps: int, end: bool) -> str:
         return f"ckpt-{stage:02d}-{env_steps:012d}-{int(end)}"
+
+    @staticmethod
+    def parse(name: str) -> tuple[int, int, bool] | None:
+        """(stage, env steps, end) of a :meth:`name`; None for any other name."""
+        m = _NAME.fullmatch(name)
+        return (int(m[1]), int(m[2]), m[3] == "1") if m else None
 
     def names(self) -> list[str]:
         return sorted(n for n in os.listdir(self.root) if n.startswith("ckpt-"))
@@ -180,6 +190,24 @@ class FileLock:
                     self.fd = None
                     return False
                 time.sleep(poll)
+
+    @staticmethod
+    def held(path: str) -> bool | None:
+        """Whether some process holds the lock at ``path`` now (None: no such file); a
+        probe that takes nothing and writes nothing."""
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except FileNotFoundError:
+            return None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        else:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            return False
+        finally:
+            os.close(fd)
 
     def release(self) -> None:
         if self.fd is not None:

@@ -14,17 +14,16 @@ so for each row that is not done the table shows one line from the job's directo
 """
 from __future__ import annotations
 
-import fcntl
 import json
 import os
-import re
 import socket
 import time
 from typing import Any, Mapping
 
+from ood_suite.evaluator.checkpoint import Checkpoints, FileLock
+
 __all__ = ["job_progress", "describe_age"]
 
-_CKPT = re.compile(r"ckpt-(\d+)-(\d+)-([01])$")
 _TAIL_BYTES = 1 << 16      # a metrics record is a few kB: the last one is in the tail
 
 
@@ -37,23 +36,6 @@ def describe_age(seconds: float) -> str:
     if s < 48 * 3600:
         return f"{s / 3600:.1f} h"
     return f"{s / 86400:.1f} days"
-
-
-def _held(lock_path: str) -> bool | None:
-    """Whether a process holds the job's lock (None: no lock file)."""
-    try:
-        fd = os.open(lock_path, os.O_RDONLY)
-    except FileNotFoundError:
-        return None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return True
-    else:
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        return False
-    finally:
-        os.close(fd)
 
 
 def _last_record(path: str) -> dict[str, Any] | None:
@@ -76,15 +58,13 @@ def _last_record(path: str) -> dict[str, Any] | None:
 
 def _last_checkpoint(ckpt_dir: str) -> str | None:
     try:
-        names = sorted(n for n in os.listdir(ckpt_dir) if _CKPT.match(n))
+        found = sorted(filter(None, map(Checkpoints.parse, os.listdir(ckpt_dir))))
     except FileNotFoundError:
         return None
-    if not names:
+    if not found:
         return None
-    stage, steps, end = _CKPT.match(names[-1]).groups()
-    if end == "1":
-        return f"end of stage {int(stage) + 1}"
-    return f"stage {int(stage) + 1} at {int(steps)} env steps"
+    stage, steps, end = found[-1]
+    return f"end of stage {stage + 1}" if end else f"stage {stage + 1} at {steps} env steps"
 
 
 def job_progress(job_dir: str | None, host: str | None = None,
@@ -98,7 +78,7 @@ def job_progress(job_dir: str | None, host: str | None = None,
         return f"its job directory is not on this machine{where}: {job_dir}"
     now = time.time() if now is None else now
     parts = []
-    held = _held(os.path.join(job_dir, ".lock")) if host in (None, here) else None
+    held = FileLock.held(os.path.join(job_dir, ".lock")) if host in (None, here) else None
     if held:
         parts.append("running")
     elif held is False:

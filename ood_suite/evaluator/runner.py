@@ -40,7 +40,6 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from ood_suite import catalog
 from ood_suite.evaluator import registry
 from ood_suite.evaluator.agent import EVALUATE
 from ood_suite.evaluator.checkpoint import (Checkpoints, FileLock, verify,
@@ -53,7 +52,8 @@ from ood_suite.evaluator.replay import SequenceReplay
 # imported from here by the leaderboard, bench and tests, as before the split
 from ood_suite.evaluator.stopping import STOP, Interrupted, install_stop_signal  # noqa: F401
 from ood_suite.evaluator.vector_envs import (env_kwargs_for, episode_length_hint,  # noqa: F401
-                                             estimate_total_steps, make_stage_env)
+                                             estimate_total_steps, make_stage_env,
+                                             target_kwargs_for)
 
 
 def _stderr(msg: str) -> None:
@@ -228,16 +228,13 @@ class JobRunner:
     # stage cache
     def _cache_key(self, k: int) -> str:
         stages = [s.as_dict() for s in self.job.stages[:k + 1]]
-        shift = self.cfg.get("target_env_kwargs")
-        if shift:
-            # they reach every stage on the target env — a pretraining too, where the
-            # target is its own Train env — so such a stage is not the same phase as one on
-            # that env of a job with another target (keyed only where given: other keys,
-            # and the caches they name, stay as they were)
-            target = catalog.bare_id(self.job.request.env_id)
-            for d in stages:
-                if catalog.bare_id(d["env"]) == target:
-                    d["target_env_kwargs"] = shift
+        for d in stages:
+            # a stage that got the target's kwargs (a pretraining too, where the target is
+            # its own Train env) is not the phase another target's job runs on that env;
+            # keyed only where given, so other keys, and the caches they name, stay
+            shift = target_kwargs_for(d["env"], self.cfg, self.job.request.env_id)
+            if shift:
+                d["target_env_kwargs"] = shift
         return digest({"agent": self.job.agent_target, "code": self.job.code_version,
                        "seed": self.seed, "config": hashed_config(self.cfg),
                        "stages": stages}, 24)

@@ -17,16 +17,24 @@ from ood_suite.evaluator.agent import EVALUATE
 from ood_suite.evaluator.protocols import Job
 
 
+def target_kwargs_for(env_id: str, config: Mapping[str, Any],
+                      target_env_id: str | None) -> dict[str, Any]:
+    """The ``target_env_kwargs`` a stage on ``env_id`` gets: all of them on the job's
+    target env (a shift's severity, not applied to the Train env of pretraining — but to
+    every stage of a target that is its own Train env), none elsewhere."""
+    if target_env_id is None or catalog.bare_id(env_id) != catalog.bare_id(target_env_id):
+        return {}
+    return dict(config.get("target_env_kwargs") or {})
+
+
 def env_kwargs_for(env_id: str, config: Mapping[str, Any],
                    target_env_id: str | None = None) -> dict[str, Any]:
     """gym.make kwargs of a stage's env: ``env_kwargs`` (every stage: image size, action
-    repeat), then ``target_env_kwargs`` if ``env_id`` is the job's target env (a shift's
-    severity, not applied to the Train env of pretraining), plus obs_mode for the suite."""
+    repeat), then :func:`target_kwargs_for`, plus obs_mode for the suite."""
     import gymnasium as gym
     import ood_suite  # noqa: F401  (registers the IDs)
     kwargs = dict(config.get("env_kwargs") or {})
-    if target_env_id is not None and catalog.bare_id(env_id) == catalog.bare_id(target_env_id):
-        kwargs.update(config.get("target_env_kwargs") or {})
+    kwargs.update(target_kwargs_for(env_id, config, target_env_id))
     if gym.spec(catalog.bare_id(env_id)).namespace == "OOD":
         kwargs.setdefault("obs_mode", config.get("obs_mode", "pixels"))
     return kwargs
