@@ -82,8 +82,10 @@ class DreamSAC(DreamerAgent):
     # `small` preset compiles V's derivative (compile_potential; the same numbers to
     # float rounding, in other kernels). 11: the `small` preset lets L_dyn's q part train
     # the posterior's p through the Euler drift (drift_to_encoder = 1; version 10's p
-    # carried none of q's velocity, and its cpu Train score was below random).
-    version = "11"
+    # carried none of q's velocity, and its cpu Train score was below random). 12: the
+    # actor's entropy weight is 0.01 (actent; the backbone's 3e-4 let the tanh-Gaussian's
+    # unbounded entropy collapse to a deterministic actor within Opt A's first updates).
+    version = "12"
 
     behavior_class = DreamSACBehavior
     resolve_config = staticmethod(resolve_config)

@@ -83,6 +83,13 @@ DEFAULTS.update({
     "intr_source": "real",        # Algorithm 1 l. 6–8; "imagined": |ΔH| along the rollout
     # --- behaviour (§7.2.4, Eq. 6)
     "ac_units": 256, "ac_layers": 4, "lambda_s": 0.01,
+    # the actor's entropy weight (the backbone's: 3e-4, set by DreamerV3 for its bounded
+    # Normal, whose entropy cannot fall below ≈ −0.9 a dimension). A tanh-Gaussian's
+    # entropy is unbounded below (the saturation term), and at 3e-4 it collapsed within
+    # ~200 updates of Opt A at the `cpu` budget (−5 → −18 over six dimensions, versions
+    # ≤ 11: a near-deterministic, bang-bang actor); at 0.01 it stays near +2 (bench/README.md,
+    # "DreamSAC's actor entropy")
+    "actent": 0.01,
     # --- memory (issue 14; bench/README.md, "Memory at the paper preset"): the same
     # gradients, computed in pieces. imag_chunk: start states imagined with a graph at
     # once (None: all; agents/dreamsac/chunked.py); checkpoint_encoder: the ResNet
