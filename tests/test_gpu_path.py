@@ -10,7 +10,6 @@
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import pickle
@@ -38,25 +37,17 @@ def _reference() -> dict:
         return json.load(f)
 
 
-def _fingerprint(agent) -> str:
-    h = hashlib.sha256()
-    for module in [agent.wm, agent.behavior, *agent.streams]:
-        for _, v in sorted(module.state_dict().items()):
-            h.update(v.detach().cpu().numpy().tobytes())
-    return h.hexdigest()[:16]
-
-
 # --- the DreamerV3 family is unchanged ------------------------------------------------
 @pytest.mark.parametrize("cls", FAMILY, ids=lambda c: c.name)
 @pytest.mark.parametrize("phase", [PRETRAIN, SCRATCH, ADAPT_B])
-def test_dreamer_family_updates_are_bitwise_what_they_were(cls, phase):
-    """Two fixed-seed updates (a mid-sequence episode start included) give the parameters
-    and metrics recorded from the code before this issue: host-sync removal, tensor
-    metrics and the device plumbing change nothing the running jobs compute. Bit for bit
-    on the torch build the reference was recorded with; on another build (PyPI's wheel
-    reports 2.13.0 where the CPU wheel reports 2.13.0+cpu; other kernels round
-    differently) the metrics of both updates — the second one's depend on the first's
-    parameters — to float tolerance."""
+def test_dreamer_family_updates_are_what_they_were(cls, phase):
+    """Two fixed-seed updates (a mid-sequence episode start included) give the metrics
+    recorded from the code before this issue (commit 370a586): host-sync removal, tensor
+    metrics and the device plumbing change nothing the running jobs compute. The metrics
+    of both updates are compared (the second one's depend on the first's parameters) to
+    float tolerance, not bit for bit: the same torch build rounds differently on another
+    CPU (the reference machine's against an AVX512 EPYC: ≤ 1e-7 relative on the losses,
+    oneDNN picks its kernels by the CPU), and a test run on whatever machine CI has."""
     ref = _reference()
     # the reference is the CPU's: on a GPU box auto would pick CUDA (TF32, other kernels)
     agent = cls(OBS, ACT, {"preset": "tiny", "imag_starts": 8, "device": "cpu"}, seed=3)
@@ -66,13 +57,9 @@ def test_dreamer_family_updates_are_bitwise_what_they_were(cls, phase):
         batch["is_first"][1, 5] = True
         metrics = agent.train(batch)
     want = ref["updates"][f"{cls.name}/{phase}"]
-    if ref["torch"] == torch.__version__:
-        assert metrics == want["metrics"]
-        assert _fingerprint(agent) == want["params"]
-    else:
-        assert metrics.keys() == want["metrics"].keys()
-        for k, v in want["metrics"].items():
-            assert metrics[k] == pytest.approx(v, rel=1e-4, abs=1e-6), k
+    assert metrics.keys() == want["metrics"].keys()
+    for k, v in want["metrics"].items():
+        assert metrics[k] == pytest.approx(v, rel=1e-4, abs=1e-6), k
 
 
 def test_job_keys_do_not_depend_on_the_device_or_a_default_precision():
