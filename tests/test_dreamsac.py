@@ -103,6 +103,37 @@ def test_tanh_entropy_is_exact_and_pulls_a_saturated_sample_back():
     assert torch.allclose(loc.grad, torch.tensor([[-2.0, 2.0]]), atol=1e-6)
 
 
+def _entropy_after_a_pull_to_the_bound(actent: float, steps: int = 300) -> float:
+    """The tanh-Gaussian actor's entropy after ``steps`` Adam steps on −(adv + actent·H),
+    adv = −0.05‖a − 1‖²: a weak, differentiable pull toward the action bound, the
+    bang-bang direction of a locomotion return's gradient."""
+    g = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    actor = TanhActor(16, 6, 64, 2)
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-3, eps=1e-5)
+    feat = torch.randn(256, 16, generator=g)
+    for _ in range(steps):
+        dist = actor(feat)
+        adv = -0.05 * ((dist.sample(g) - 1.0) ** 2).sum(-1)
+        loss = -(adv + actent * dist.entropy()).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return float(dist.entropy().mean())
+
+
+def test_the_actor_entropy_weight_keeps_the_tanh_gaussian_from_collapsing():
+    """A tanh-Gaussian's entropy is unbounded below (its saturation term), so DreamerV3's
+    weight, set for a bounded Normal (≥ −0.9 nats a dimension), lets a pull toward the
+    bound drive it to a deterministic, saturated actor — what versions ≤ 11 did in Opt A
+    (entropy −5 → −18 within ~200 updates). DreamSAC's own weight keeps it above −|A|."""
+    from agents.dreamer.config import DEFAULTS as BACKBONE
+    ours = resolve_config(budget="cpu")["actent"]
+    assert ours > BACKBONE["actent"]
+    assert _entropy_after_a_pull_to_the_bound(ours) > -6.0
+    assert _entropy_after_a_pull_to_the_bound(BACKBONE["actent"]) < -12.0
+
+
 @pytest.mark.parametrize("bad", [0, -1.0, "5", True])
 def test_a_bad_post_bound_is_a_clear_error(bad):
     with pytest.raises(ValueError, match="post_bound.? must be"):
