@@ -1057,9 +1057,10 @@ _RECORDED_UPDATES = {
 }
 
 # recorded before version 6 bounded the posterior mean, version 7 detached Z_{t−1} in
-# L_dyn, version 8 bounded the stds and version 9 flowed the posterior mean: these cases keep the settings they were recorded with
+# L_dyn, version 8 bounded the stds, version 9 flowed the posterior mean and version 12
+# raised the actor's entropy weight: these cases keep the settings they were recorded with
 _UNBOUNDED = {"post_bound": None, "dyn_to_encoder": 1.0, "max_std": None,
-              "prior_from_mean": False}
+              "prior_from_mean": False, "actent": 3e-4}
 _UPDATE_CASES = {
     "pretrain": (_UNBOUNDED, PRETRAIN),
     "pretrain_separable": ({**_UNBOUNDED, "ham_separable": True}, PRETRAIN),
@@ -1073,7 +1074,9 @@ _UPDATE_CASES = {
 def test_fixed_seed_updates_give_the_recorded_losses(case):
     """Issue 16 made the update cheaper without changing what it computes: two seeded
     updates reproduce the metrics recorded from the code before that work (float
-    tolerance: kernels may sum in another order). Covers the tiny preset's general H
+    tolerance: kernels may sum in another order, and another CPU rounds differently —
+    the means of the near-zero rewards and returns of a fresh head differed by up to
+    3e-8 on an AVX512 EPYC). Covers the tiny preset's general H
     (Euler training, explicit leapfrog imagination), the small preset's separable H
     (the carried leapfrog cache), the extrinsic phase and imagination in chunks."""
     kw, phase = _UPDATE_CASES[case]
@@ -1087,7 +1090,7 @@ def test_fixed_seed_updates_give_the_recorded_losses(case):
         got = agent.train(batch(seed=i, reward=phase != PRETRAIN))
         assert set(got) == set(expected), (i, set(got) ^ set(expected))
         for k, v in expected.items():
-            assert got[k] == pytest.approx(v, rel=1e-4, abs=1e-9), (i, k, got[k], v)
+            assert got[k] == pytest.approx(v, rel=1e-4, abs=1e-7), (i, k, got[k], v)
     with torch.no_grad():
         total = sum(float(p.double().sum()) for p in
                     list(agent.wm.parameters()) + list(agent.behavior.parameters()))
