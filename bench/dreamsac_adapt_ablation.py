@@ -20,7 +20,12 @@ real job left in its stage cache, with ``--set`` applied to the job's config:
    job (``results/<budget>/<agent>.jsonl``) and the Opt A phase's training means.
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl python bench/dreamsac_adapt_ablation.py --seed 1 \\
-        --runs runs --set actent=0.01 --out bench/results/dreamsac_adapt_actent0.01_s1.json
+        --runs runs --set actent=3e-4 --out bench/results/dreamsac_adapt_actent3e-4_s1.json
+
+(The unmodified job is the agent's current version — at DreamSAC version 12 its
+``actent`` is 0.01, so the version-11 question, "does 0.01 help?", is asked from 12's
+side as ``--set actent=3e-4``. A pretraining stored by an earlier version has another
+key and is not found.)
 
 The overrides must leave the pretraining as it was for the comparison to mean something:
 keys that only the behaviour learner reads in Opt A (``actent``, ``lr_actor_critic``,
@@ -142,6 +147,10 @@ def main() -> None:
     with open(args.out, "w") as f:
         json.dump(out, f, indent=1, default=float)
     base_score = "—" if stored is None else f"{stored['return_mean']:.1f}"
+    if stored is None:
+        print(f"note: no stored result of the unmodified job at {base.code_version} in "
+              f"results/{args.budget}/{args.agent}.jsonl: the JSON's \"unmodified\" is null "
+              f"(export the job's result to compare)", file=sys.stderr)
     ent = out["variant"]["adapt"].get("train_mean", {}).get("actor_entropy")
     print(f"{args.agent} {args.env} seed {args.seed} {dict(overrides)}: "
           f"Train {m.get('return_mean'):.1f} ± {m.get('return_std'):.1f} "

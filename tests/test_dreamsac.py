@@ -125,13 +125,30 @@ def _entropy_after_a_pull_to_the_bound(actent: float, steps: int = 300) -> float
 def test_the_actor_entropy_weight_keeps_the_tanh_gaussian_from_collapsing():
     """A tanh-Gaussian's entropy is unbounded below (its saturation term), so DreamerV3's
     weight, set for a bounded Normal (≥ −0.9 nats a dimension), lets a pull toward the
-    bound drive it to a deterministic, saturated actor — what versions ≤ 11 did in Opt A
-    (entropy −5 → −18 within ~200 updates). DreamSAC's own weight keeps it above −|A|."""
+    bound drive it to a deterministic, saturated actor — what version 11 did in Opt A
+    (seed 1: +2.3 → −17.7 nats). DreamSAC's own weight keeps it above −|A| = −6."""
     from agents.dreamer.config import DEFAULTS as BACKBONE
     ours = resolve_config(budget="cpu")["actent"]
     assert ours > BACKBONE["actent"]
     assert _entropy_after_a_pull_to_the_bound(ours) > -6.0
     assert _entropy_after_a_pull_to_the_bound(BACKBONE["actent"]) < -12.0
+
+
+def test_the_update_weighs_the_actor_entropy_by_actent():
+    """The weight the test above calibrates is the one DreamSAC's update uses: one fixed-
+    seed update with another ``actent`` trains another actor and the same world model."""
+    def after_one_update(actent):
+        agent = tiny(seed=0, actent=actent)
+        agent.begin_phase(SCRATCH)
+        agent.train(batch(seed=0))
+        return agent
+
+    base, same, other = after_one_update(0.01), after_one_update(0.01), after_one_update(1.0)
+    pairs = lambda m1, m2: zip(m1.state_dict().values(), m2.state_dict().values())
+    assert all(torch.equal(a, b) for a, b in pairs(base.behavior.actor, same.behavior.actor))
+    assert all(torch.equal(a, b) for a, b in pairs(base.wm, other.wm))
+    assert not all(torch.equal(a, b) for a, b in pairs(base.behavior.actor,
+                                                        other.behavior.actor))
 
 
 @pytest.mark.parametrize("bad", [0, -1.0, "5", True])

@@ -37,15 +37,25 @@ def _reference() -> dict:
         return json.load(f)
 
 
+def _param_sum(agent) -> float:
+    """The float64 sum of every floating-point tensor the update trains or keeps."""
+    with torch.no_grad():
+        return sum(float(v.double().sum()) for module in [agent.wm, agent.behavior,
+                                                          *agent.streams]
+                   for v in module.state_dict().values() if v.is_floating_point())
+
+
 # --- the DreamerV3 family is unchanged ------------------------------------------------
 @pytest.mark.parametrize("cls", FAMILY, ids=lambda c: c.name)
 @pytest.mark.parametrize("phase", [PRETRAIN, SCRATCH, ADAPT_B])
 def test_dreamer_family_updates_are_what_they_were(cls, phase):
-    """Two fixed-seed updates (a mid-sequence episode start included) give the metrics
-    recorded from the code before this issue (commit 370a586): host-sync removal, tensor
-    metrics and the device plumbing change nothing the running jobs compute. The metrics
-    of both updates are compared (the second one's depend on the first's parameters) to
-    float tolerance, not bit for bit: the same torch build rounds differently on another
+    """Two fixed-seed updates (a mid-sequence episode start included) give the metrics and
+    the parameters recorded from the code before this issue (commit 370a586): host-sync
+    removal, tensor metrics and the device plumbing change nothing the running jobs
+    compute. The metrics of both updates (the second one's depend on the first's
+    parameters) and a float64 sum of the parameters are compared to float tolerance, not
+    bit for bit (that commit's code and this one's give the same sums to the last bit on
+    one machine): the same torch build rounds differently on another
     CPU (the reference machine's against an AVX512 EPYC: ≤ 1e-7 relative on the losses,
     oneDNN picks its kernels by the CPU), and a test run on whatever machine CI has."""
     ref = _reference()
@@ -60,6 +70,7 @@ def test_dreamer_family_updates_are_what_they_were(cls, phase):
     assert metrics.keys() == want["metrics"].keys()
     for k, v in want["metrics"].items():
         assert metrics[k] == pytest.approx(v, rel=1e-4, abs=1e-6), k
+    assert _param_sum(agent) == pytest.approx(want["param_sum"], rel=1e-6)
 
 
 def test_job_keys_do_not_depend_on_the_device_or_a_default_precision():

@@ -86,8 +86,8 @@ DEFAULTS.update({
     # the actor's entropy weight (the backbone's: 3e-4, set by DreamerV3 for its bounded
     # Normal, whose entropy cannot fall below ≈ −0.9 a dimension). A tanh-Gaussian's
     # entropy is unbounded below (the saturation term), and at 3e-4 it collapsed within
-    # ~200 updates of Opt A at the `cpu` budget (−5 → −18 over six dimensions, versions
-    # ≤ 11: a near-deterministic, bang-bang actor); at 0.01 it fell only to +1.9 by
+    # ~200 updates of Opt A at the `cpu` budget (version 11, seed 1: +2.3 → −17.7 nats over
+    # six dimensions, a near-deterministic, saturated actor); at 0.01 it fell only to +1.9 by
     # 7 000 steps (one seed; bench/README.md, "DreamSAC's actor entropy")
     "actent": 0.01,
     # --- memory (issue 14; bench/README.md, "Memory at the paper preset"): the same
