@@ -87,8 +87,9 @@ DEFAULTS.update({
     # Normal, whose entropy cannot fall below ≈ −0.9 a dimension). A tanh-Gaussian's
     # entropy is unbounded below (the saturation term), and at 3e-4 it collapsed within
     # ~200 updates of Opt A at the `cpu` budget (version 11, seed 1: +2.3 → −17.7 nats over
-    # six dimensions, a near-deterministic, saturated actor); at 0.01 it fell only to +1.9 by
-    # 7 000 steps (one seed; bench/README.md, "DreamSAC's actor entropy")
+    # six dimensions, a near-deterministic, saturated actor); at 0.01 it stays positive
+    # (+0.3 to +4.1 through version 12's Opt A, seeds 0–1; bench/README.md, "DreamSAC's
+    # actor entropy")
     "actent": 0.01,
     # --- memory (issue 14; bench/README.md, "Memory at the paper preset"): the same
     # gradients, computed in pieces. imag_chunk: start states imagined with a graph at
