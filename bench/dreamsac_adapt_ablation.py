@@ -146,11 +146,13 @@ def main() -> None:
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(out, f, indent=1, default=float)
-    base_score = "—" if stored is None else f"{stored['return_mean']:.1f}"
     if stored is None:
+        base_score = "—"
         print(f"note: no stored result of the unmodified job at {base.code_version} in "
               f"results/{args.budget}/{args.agent}.jsonl: the JSON's \"unmodified\" is null "
               f"(export the job's result to compare)", file=sys.stderr)
+    else:
+        base_score = f"{stored['return_mean']:.1f}"
     ent = out["variant"]["adapt"].get("train_mean", {}).get("actor_entropy")
     print(f"{args.agent} {args.env} seed {args.seed} {dict(overrides)}: "
           f"Train {m.get('return_mean'):.1f} ± {m.get('return_std'):.1f} "
