@@ -54,10 +54,10 @@ def test_dreamer_family_updates_are_what_they_were(cls, phase):
     removal, tensor metrics and the device plumbing change nothing the running jobs
     compute. The metrics of both updates (the second one's depend on the first's
     parameters) and a float64 sum of the parameters are compared to float tolerance, not
-    bit for bit (that commit's code and this one's give the same sums to the last bit on
-    one machine): the same torch build rounds differently on another
-    CPU (the reference machine's against an AVX512 EPYC: ≤ 1e-7 relative on the losses,
-    oneDNN picks its kernels by the CPU), and a test run on whatever machine CI has."""
+    bit for bit: the same torch build rounds differently on another CPU (oneDNN picks its
+    kernels by the CPU; the reference machine's losses against an AVX512 EPYC's: ≤ 1e-7
+    relative), and CI runs on whatever machine it has. On one machine that commit's code
+    and this one's give the same sums to the last bit."""
     ref = _reference()
     # the reference is the CPU's: on a GPU box auto would pick CUDA (TF32, other kernels)
     agent = cls(OBS, ACT, {"preset": "tiny", "imag_starts": 8, "device": "cpu"}, seed=3)
